@@ -1,0 +1,449 @@
+"""Soft Actor-Critic (Haarnoja et al. 2018) for K MDPs at once, as one batched model.
+
+Every weight has a leading task dimension K: agent k only ever sees MDP k's data, and the loss is
+the sum over tasks of each task's mean loss, so one Adam over the stacked weights performs the
+same update as K separate SACs (K = 1 is plain SAC). Two modes:
+
+- online: one env per MDP, stepped together; the whole replay buffer of MDP k is that MDP's
+  batch B_k (the paper's data), and a deterministic evaluation every so many steps gives MDP k's
+  learning curve (the "SAC trained from scratch" reference);
+- batch ("Batch SAC", paper section 5.1): the replay buffers are filled from files and the agents
+  learn with no env interaction at all.
+
+All randomness of an update (minibatch indices, the policy's Gaussian noise) is drawn together
+with the minibatch, so an update is a function of (weights, minibatch) alone: that is what lets a
+test check agent k of the batched model against a lone agent, and keeps the update free of host
+synchronisation.
+
+This file imports nothing from its project; ``python sac.py --help`` works wherever it is copied.
+Env ids of a module that registers them on import work as ``"module:namespace/Id-v0"``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Callable
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+from safetensors.torch import load_file, save_file
+
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+BUFFER_KEYS = ("obs", "actions", "rewards", "next_obs", "terminations", "truncations")
+
+
+def _doc(default, help: str):
+    return field(default=default, metadata={"help": help})
+
+
+@dataclass
+class SACConfig:
+    """Hyperparameters of SAC (rlkit / CleanRL defaults unless a preset says otherwise)."""
+
+    total_steps: int = _doc(100_000, "env steps per MDP in online mode (the size of each batch)")
+    learning_starts: int = _doc(5_000, "uniformly random env steps before the first update")
+    update_ratio: float = _doc(1.0, "gradient updates per env step once learning has started")
+    batch_size: int = _doc(256, "transitions per MDP in each minibatch")
+    hidden: int = _doc(256, "width of the two hidden layers of actor and critics")
+    gamma: float = _doc(0.99, "discount factor")
+    tau: float = _doc(0.005, "Polyak rate of the target critics")
+    policy_lr: float = _doc(3e-4, "Adam learning rate of the actor")
+    q_lr: float = _doc(3e-4, "Adam learning rate of the twin critics")
+    alpha_lr: float = _doc(3e-4, "Adam learning rate of the entropy temperature")
+    target_entropy_scale: float = _doc(1.0, "target entropy is -scale * action dimension")
+    eval_every: int = _doc(5_000, "env steps between deterministic evaluations (learning curve)")
+    eval_episodes: int = _doc(1, "episodes per MDP at each evaluation")
+
+
+# --------------------------------------------------------------------------- networks
+
+
+class VectorizedLinear(nn.Module):
+    """K independent linear layers: [K, B, in] -> [K, B, out] with one batched matmul."""
+
+    def __init__(self, members: int, in_features: int, out_features: int):
+        super().__init__()
+        self.weight = nn.Parameter(torch.empty(members, in_features, out_features))
+        self.bias = nn.Parameter(torch.empty(members, 1, out_features))
+        bound = 1.0 / math.sqrt(in_features)  # nn.Linear's default initialisation
+        nn.init.uniform_(self.weight, -bound, bound)
+        nn.init.uniform_(self.bias, -bound, bound)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.baddbmm(self.bias, x, self.weight)
+
+
+def vectorized_mlp(members: int, sizes: list[int]) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i, (n_in, n_out) in enumerate(zip(sizes[:-1], sizes[1:])):
+        layers.append(VectorizedLinear(members, n_in, n_out))
+        if i < len(sizes) - 2:
+            layers.append(nn.ReLU())
+    return nn.Sequential(*layers)
+
+
+class TwinCritic(nn.Module):
+    """Q1 and Q2 of K agents as one ensemble of 2K members (member q*K + k is Q_q of agent k)."""
+
+    def __init__(self, k: int, obs_dim: int, act_dim: int, hidden: int):
+        super().__init__()
+        self.k = k
+        self.net = vectorized_mlp(2 * k, [obs_dim + act_dim, hidden, hidden, 1])
+
+    def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """[K, B, obs], [K, B, act] -> [2, K, B, 1]."""
+        x = torch.cat([obs, actions], -1).repeat(2, 1, 1)
+        return self.net(x).view(2, self.k, x.shape[1], 1)
+
+
+class Actor(nn.Module):
+    """Tanh-squashed Gaussian policy of K agents."""
+
+    def __init__(self, k: int, obs_dim: int, act_dim: int, hidden: int, low, high):
+        super().__init__()
+        self.net = vectorized_mlp(k, [obs_dim, hidden, hidden, 2 * act_dim])
+        low, high = torch.as_tensor(low, dtype=torch.float32), torch.as_tensor(high, dtype=torch.float32)
+        self.register_buffer("action_scale", (high - low) / 2)
+        self.register_buffer("action_bias", (high + low) / 2)
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, log_std = self.net(obs).chunk(2, -1)
+        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1)
+        return mean, log_std
+
+    def sample(self, obs: torch.Tensor, noise: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Reparameterised action and its log-probability, given standard normal ``noise``."""
+        mean, log_std = self(obs)
+        pre_tanh = mean + log_std.exp() * noise
+        squashed = torch.tanh(pre_tanh)
+        log_prob = -0.5 * noise.pow(2) - log_std - 0.5 * math.log(2 * math.pi)
+        log_prob = log_prob - torch.log(self.action_scale * (1 - squashed.pow(2)) + 1e-6)
+        return squashed * self.action_scale + self.action_bias, log_prob.sum(-1, keepdim=True)
+
+    def deterministic(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self(obs)[0]) * self.action_scale + self.action_bias
+
+
+class SAC(nn.Module):
+    """K SAC agents: actor, twin critics, target critics and per-task entropy temperatures."""
+
+    def __init__(self, k: int, obs_dim: int, act_dim: int, low, high, config: SACConfig):
+        super().__init__()
+        self.k, self.obs_dim, self.act_dim, self.config = k, obs_dim, act_dim, config
+        self.actor = Actor(k, obs_dim, act_dim, config.hidden, low, high)
+        self.critic = TwinCritic(k, obs_dim, act_dim, config.hidden)
+        self.critic_target = TwinCritic(k, obs_dim, act_dim, config.hidden)
+        self.critic_target.load_state_dict(self.critic.state_dict())
+        self.critic_target.requires_grad_(False)
+        self.log_alpha = nn.Parameter(torch.zeros(k, 1, 1))
+        self.target_entropy = -config.target_entropy_scale * act_dim
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=config.policy_lr)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=config.q_lr)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=config.alpha_lr)
+
+    def update(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """One gradient step of every agent on its own minibatch; returns per-task losses [K]."""
+        alpha = self.log_alpha.exp().detach()
+        with torch.no_grad():
+            next_actions, next_log_prob = self.actor.sample(batch["next_obs"], batch["noise_next"])
+            next_q = self.critic_target(batch["next_obs"], next_actions).min(0).values
+            soft_next_value = next_q - alpha * next_log_prob
+            # Bootstrap through time-limit truncations: only a true termination ends the return.
+            target_q = batch["rewards"] + self.config.gamma * (1 - batch["terminations"]) * soft_next_value
+        q = self.critic(batch["obs"], batch["actions"])
+        q_loss_per_task = (q - target_q).pow(2).mean(dim=(2, 3)).sum(0)
+        self.critic_opt.zero_grad(set_to_none=True)
+        q_loss_per_task.sum().backward()
+        self.critic_opt.step()
+
+        actions, log_prob = self.actor.sample(batch["obs"], batch["noise_pi"])
+        q_pi = self.critic(batch["obs"], actions).min(0).values
+        actor_loss_per_task = (alpha * log_prob - q_pi).mean(dim=(1, 2))
+        self.actor_opt.zero_grad(set_to_none=True)
+        actor_loss_per_task.sum().backward()
+        self.actor_opt.step()
+
+        alpha_loss_per_task = -(self.log_alpha * (log_prob.detach() + self.target_entropy)).mean(dim=(1, 2))
+        self.alpha_opt.zero_grad(set_to_none=True)
+        alpha_loss_per_task.sum().backward()
+        self.alpha_opt.step()
+
+        with torch.no_grad():
+            target_params = list(self.critic_target.parameters())
+            torch._foreach_lerp_(target_params, list(self.critic.parameters()), self.config.tau)
+        return {"q_loss": q_loss_per_task.detach(), "actor_loss": actor_loss_per_task.detach(),
+                "alpha": alpha.view(-1)}
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
+        """[K, obs] observations, one per MDP -> [K, act] actions."""
+        device = self.log_alpha.device
+        obs_t = torch.as_tensor(obs, dtype=torch.float32, device=device).unsqueeze(1)
+        if deterministic:
+            actions = self.actor.deterministic(obs_t)
+        else:
+            actions, _ = self.actor.sample(obs_t, torch.randn(self.k, 1, self.act_dim, device=device))
+        return actions.squeeze(1).cpu().numpy()
+
+
+# --------------------------------------------------------------------------- replay buffer
+
+
+class ReplayBuffer:
+    """K preallocated replay buffers on the training device, one per MDP, sampled independently."""
+
+    def __init__(self, k: int, capacity: int, obs_dim: int, act_dim: int, device="cpu"):
+        shapes = {"obs": obs_dim, "actions": act_dim, "rewards": 1, "next_obs": obs_dim,
+                  "terminations": 1, "truncations": 1}
+        self.data = {key: torch.zeros(k, capacity, dim, device=device) for key, dim in shapes.items()}
+        self.k, self.capacity, self.act_dim, self.device = k, capacity, act_dim, device
+        self.sizes = torch.zeros(k, dtype=torch.long, device=device)
+        self.position = 0  # online mode fills all K buffers in lockstep
+
+    def add(self, transition: dict[str, np.ndarray]) -> None:
+        """One transition for each of the K MDPs; each value is [K, dim] or [K]."""
+        for key, value in transition.items():
+            value = torch.as_tensor(np.asarray(value, dtype=np.float32), device=self.device)
+            self.data[key][:, self.position] = value.view(self.k, -1)
+        self.position += 1
+        self.sizes.fill_(self.position)
+
+    @classmethod
+    def from_batches(cls, batches: list[dict[str, np.ndarray]], device="cpu") -> "ReplayBuffer":
+        """Fill K buffers from K batches (dicts of arrays with ``BUFFER_KEYS``), sizes may differ."""
+        sizes = [len(b["rewards"]) for b in batches]
+        buffer = cls(len(batches), max(sizes), batches[0]["obs"].shape[1],
+                     batches[0]["actions"].shape[1], device)
+        for k, batch in enumerate(batches):
+            for key in BUFFER_KEYS:
+                value = torch.as_tensor(np.asarray(batch[key], dtype=np.float32), device=device)
+                buffer.data[key][k, : sizes[k]] = value.view(sizes[k], -1)
+        buffer.sizes = torch.as_tensor(sizes, device=device)
+        buffer.position = max(sizes)
+        return buffer
+
+    def sample(self, batch_size: int) -> dict[str, torch.Tensor]:
+        """A minibatch per MDP, [K, B, dim], plus the policy noise the update will use."""
+        idx = (torch.rand(self.k, batch_size, device=self.device) * self.sizes[:, None]).long()
+        batch = {key: value[torch.arange(self.k, device=self.device)[:, None], idx]
+                 for key, value in self.data.items()}
+        batch["noise_next"] = torch.randn(self.k, batch_size, self.act_dim, device=self.device)
+        batch["noise_pi"] = torch.randn(self.k, batch_size, self.act_dim, device=self.device)
+        return batch
+
+    def to_numpy(self, k: int) -> dict[str, np.ndarray]:
+        """MDP k's batch in the file format: float32 arrays, rewards and flags flat."""
+        size = int(self.sizes[k])
+        out = {key: self.data[key][k, :size].cpu().numpy() for key in BUFFER_KEYS}
+        for key in ("rewards", "terminations", "truncations"):
+            out[key] = out[key][:, 0]
+        return out
+
+
+def save_batch(path: str | Path, batch: dict[str, np.ndarray]) -> None:
+    """Write one MDP's batch as .npz, atomically (temp file, then ``os.replace``)."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        np.savez(f, **{key: batch[key] for key in BUFFER_KEYS})
+    os.replace(tmp, path)
+
+
+def load_batch(path: str | Path) -> dict[str, np.ndarray]:
+    """Read one MDP's batch; refuses pickled objects, missing keys, ragged or non-finite data."""
+    with np.load(path, allow_pickle=False) as data:
+        missing = [key for key in BUFFER_KEYS if key not in data]
+        if missing:
+            raise ValueError(f"{path}: missing arrays {missing}")
+        batch = {key: np.asarray(data[key], dtype=np.float32) for key in BUFFER_KEYS}
+    n = len(batch["rewards"])
+    if n == 0 or any(len(v) != n for v in batch.values()):
+        raise ValueError(f"{path}: arrays are empty or of different lengths")
+    bad = [key for key, value in batch.items() if not np.isfinite(value).all()]
+    if bad:
+        raise ValueError(f"{path}: NaN or inf in {bad}")
+    return batch
+
+
+# --------------------------------------------------------------------------- envs and evaluation
+
+
+def make_vector_env(env_id: str, env_kwargs: list[dict]) -> gym.vector.SyncVectorEnv:
+    """One env per MDP, stepped together. SAME_STEP autoreset hands back the true last observation
+    in ``info["final_obs"]``, so no reset step is ever mistaken for a transition."""
+    def thunk(kwargs):
+        return lambda: gym.make(env_id, **kwargs)
+    return gym.vector.SyncVectorEnv([thunk(kw) for kw in env_kwargs],
+                                    autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+
+
+def evaluate(agent: SAC, envs: gym.vector.VectorEnv, episodes: int, seed: int) -> np.ndarray:
+    """Mean undiscounted return of each agent's deterministic policy on its own MDP: [K]."""
+    obs, _ = envs.reset(seed=seed)
+    returns = np.zeros((envs.num_envs, episodes))
+    finished = np.zeros(envs.num_envs, dtype=int)
+    running = np.zeros(envs.num_envs)
+    while (finished < episodes).any():
+        obs, rewards, terminations, truncations, _ = envs.step(agent.act(obs, deterministic=True))
+        running += rewards
+        for k in np.flatnonzero(terminations | truncations):
+            if finished[k] < episodes:
+                returns[k, finished[k]] = running[k]
+                finished[k] += 1
+            running[k] = 0.0
+    return returns.mean(1)
+
+
+ProgressFn = Callable[[int, dict], None]
+
+
+def train_online(env_id: str, env_kwargs: list[dict], config: SACConfig, seed: int = 0,
+                 device: str = "cpu", progress: ProgressFn | None = None):
+    """Train one SAC per MDP online, all at once. Returns (agent, buffer, curve) where
+    ``curve`` is an array [evaluations, 1 + K]: env steps, then each MDP's mean eval return."""
+    torch.manual_seed(seed)
+    np.random.seed(seed)
+    envs = make_vector_env(env_id, env_kwargs)
+    eval_envs = make_vector_env(env_id, env_kwargs)
+    k = envs.num_envs
+    space = envs.single_action_space
+    obs_dim, act_dim = envs.single_observation_space.shape[0], space.shape[0]
+    agent = SAC(k, obs_dim, act_dim, space.low, space.high, config).to(device)
+    buffer = ReplayBuffer(k, config.total_steps, obs_dim, act_dim, device)
+    envs.action_space.seed(seed)
+    obs, _ = envs.reset(seed=seed)
+    curve, updates_done, start = [], 0, time.perf_counter()
+    for step in range(1, config.total_steps + 1):
+        if step <= config.learning_starts:
+            actions = envs.action_space.sample()
+        else:
+            actions = agent.act(obs)
+        next_obs, rewards, terminations, truncations, infos = envs.step(actions)
+        stored_next_obs = next_obs.copy()
+        if "_final_obs" in infos:
+            for j in np.flatnonzero(infos["_final_obs"]):
+                stored_next_obs[j] = infos["final_obs"][j]
+        buffer.add({"obs": obs, "actions": actions, "rewards": rewards, "next_obs": stored_next_obs,
+                    "terminations": terminations, "truncations": truncations})
+        obs = next_obs
+        if step > config.learning_starts:
+            due = int((step - config.learning_starts) * config.update_ratio)
+            while updates_done < due:
+                agent.update(buffer.sample(config.batch_size))
+                updates_done += 1
+        if step % config.eval_every == 0 or step == config.total_steps:
+            returns = evaluate(agent, eval_envs, config.eval_episodes, seed + 10_000)
+            curve.append([step, *returns])
+            if progress:
+                progress(step, {"sps": step / (time.perf_counter() - start),
+                                "eval_return": returns, "updates": updates_done})
+        elif progress and step % 100 == 0:
+            progress(step, {"sps": step / (time.perf_counter() - start), "updates": updates_done})
+    envs.close()
+    eval_envs.close()
+    return agent, buffer, np.asarray(curve, dtype=np.float64)
+
+
+def train_batch(agent: SAC, buffer: ReplayBuffer, updates: int, progress: ProgressFn | None = None,
+                progress_every: int = 500) -> SAC:
+    """Batch SAC: ``updates`` gradient steps of every agent on its fixed buffer, no env at all."""
+    start = time.perf_counter()
+    for update in range(1, updates + 1):
+        agent.update(buffer.sample(agent.config.batch_size))
+        if progress and (update % progress_every == 0 or update == updates):
+            progress(update, {"ups": update / (time.perf_counter() - start)})
+    return agent
+
+
+# --------------------------------------------------------------------------- saving
+
+
+def save_agent(agent: SAC, path: str | Path, metadata: dict | None = None) -> None:
+    """Weights as safetensors (atomic); the config and shapes travel in the file's metadata."""
+    path = Path(path)
+    info = {"k": agent.k, "obs_dim": agent.obs_dim, "act_dim": agent.act_dim,
+            "config": asdict(agent.config), **(metadata or {})}
+    tensors = {name: t.detach().cpu().contiguous() for name, t in agent.state_dict().items()}
+    tmp = path.with_name(path.name + ".tmp")
+    save_file(tensors, str(tmp), metadata={"sac": json.dumps(info)})
+    os.replace(tmp, path)
+
+
+def load_agent(path: str | Path, device: str = "cpu") -> SAC:
+    """Rebuild the agents saved by ``save_agent``; a damaged file raises ValueError."""
+    from safetensors import safe_open
+
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            info = json.loads(f.metadata()["sac"])
+        tensors = load_file(str(path))
+        config = SACConfig(**info["config"])
+        scale, bias = tensors["actor.action_scale"], tensors["actor.action_bias"]
+        agent = SAC(info["k"], info["obs_dim"], info["act_dim"], bias - scale, bias + scale, config)
+        agent.load_state_dict(tensors)
+    except Exception as e:  # safetensors, json and torch each raise their own kinds
+        raise ValueError(f"{path}: not a readable SAC weights file ({e})") from e
+    return agent.to(device)
+
+
+# --------------------------------------------------------------------------- command line
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(
+        description="Batched SAC: online on K MDPs (writes each MDP's replay buffer), "
+                    "or in batch mode from buffer files.")
+    parser.add_argument("--env-id", default="Pendulum-v1", help="gymnasium id ('module:id' ok)")
+    parser.add_argument("--env-kwargs", default="[{}]",
+                        help="JSON list of constructor keywords, one dict per MDP (K = its length)")
+    parser.add_argument("--buffers", nargs="*", default=None,
+                        help="batch mode: train on these .npz batches instead of interacting")
+    parser.add_argument("--updates", type=int, default=10_000, help="batch mode: gradient steps")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--out", default="sac_out", help="folder for buffers, curve and weights")
+    for f in fields(SACConfig):
+        parser.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default),
+                            default=f.default, help=f.metadata["help"])
+    args = parser.parse_args(argv)
+    config = SACConfig(**{f.name: getattr(args, f.name) for f in fields(SACConfig)})
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    env_kwargs = json.loads(args.env_kwargs)
+
+    def report(step, info):
+        if "eval_return" in info or "ups" in info:
+            print(f"step {step}: " + ", ".join(f"{key} {np.round(value, 2)}" for key, value in info.items()))
+
+    if args.buffers:
+        torch.manual_seed(args.seed)
+        batches = [load_batch(p) for p in args.buffers]
+        buffer = ReplayBuffer.from_batches(batches, args.device)
+        space = gym.make(args.env_id, **env_kwargs[0]).action_space
+        agent = SAC(buffer.k, buffer.data["obs"].shape[2], buffer.act_dim, space.low, space.high,
+                    config).to(args.device)
+        train_batch(agent, buffer, args.updates, report)
+        if len(env_kwargs) == buffer.k:
+            print("eval return per MDP:", evaluate(agent, make_vector_env(args.env_id, env_kwargs),
+                                                    config.eval_episodes, args.seed + 10_000))
+    else:
+        agent, buffer, curve = train_online(args.env_id, env_kwargs, config, args.seed, args.device,
+                                            report)
+        for k in range(agent.k):
+            save_batch(out / f"task_{k:02d}.npz", buffer.to_numpy(k))
+        np.savetxt(out / "curve.csv", curve, delimiter=",", comments="",
+                   header="env_steps," + ",".join(f"task_{k:02d}" for k in range(agent.k)))
+    save_agent(agent, out / "sac.safetensors")
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
