@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+import sys
 import time
 from dataclasses import asdict, replace
 from datetime import datetime
@@ -20,9 +21,16 @@ import gymnasium as gym
 import numpy as np
 import torch
 import typer
+from rich import box
 from rich.console import Console
-from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
-                           TimeRemainingColumn)
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
 from rich.table import Table
 
 import envs
@@ -30,8 +38,9 @@ import sac
 
 app = typer.Typer(help="Pre-train RL policies from existing data of many MDPs (tiMe).",
                   no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False)
-console = Console()
-error_console = Console(stderr=True)
+# Piped output (logs, CI) gets a fixed width instead of Rich's 80 columns, so tables stay whole.
+console = Console(width=None if sys.stdout.isatty() else 120)
+error_console = Console(stderr=True, width=None if sys.stderr.isatty() else 200)
 
 
 class BadInput(Exception):
@@ -218,9 +227,8 @@ def collect_phase(run: Path, config: dict, progress: Progress) -> None:
 @app.command()
 def families() -> None:
     """List the task families: env id, task parameter, interval, default N, test tasks."""
-    table = Table(title="bmrl task families")
-    for column in ("family", "env id", "parameter", "interval", "default N", "episode",
-                   "test tasks"):
+    table = Table(title="bmrl task families", box=box.SIMPLE_HEAD)
+    for column in ("family", "env id", "parameter", "interval", "train N", "steps", "test tasks"):
         table.add_column(column)
     for fam in envs.FAMILIES.values():
         table.add_row(fam.name, fam.env_id, fam.parameter, f"[{fam.low:g}, {fam.high:.4g}]",

@@ -26,9 +26,9 @@ import json
 import math
 import os
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Callable
 
 import gymnasium as gym
 import numpy as np
@@ -217,7 +217,7 @@ class ReplayBuffer:
         self.sizes.fill_(self.position)
 
     @classmethod
-    def from_batches(cls, batches: list[dict[str, np.ndarray]], device="cpu") -> "ReplayBuffer":
+    def from_batches(cls, batches: list[dict[str, np.ndarray]], device="cpu") -> ReplayBuffer:
         """Fill K buffers from K batches (dicts of arrays with ``BUFFER_KEYS``), sizes may differ."""
         sizes = [len(b["rewards"]) for b in batches]
         buffer = cls(len(batches), max(sizes), batches[0]["obs"].shape[1],

@@ -1,0 +1,88 @@
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+import cli
+import sac
+
+runner = CliRunner()
+
+
+def invoke(*args):
+    return runner.invoke(cli.app, [str(a) for a in args])
+
+
+def assert_bad_input(result, fragment):
+    assert result.exit_code == 2, result.output
+    assert fragment in result.output
+    assert "Traceback" not in result.output
+    assert len(result.output.strip().splitlines()) == 1, result.output
+
+
+def test_families_table_lists_every_family():
+    result = invoke("families")
+    assert result.exit_code == 0
+    for name in ("point", "hopper", "halfcheetah"):
+        assert name in result.output
+
+
+@pytest.fixture(scope="module")
+def point_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs") / "point"
+    result = invoke("collect", "point", "--preset", "smoke", "--seed", "3", "--out", out)
+    assert result.exit_code == 0, result.output
+    return out
+
+
+def test_collect_writes_a_complete_run_folder(point_run):
+    config = json.loads((point_run / "config.json").read_text())
+    assert config["seed"] == 3 and config["mdps"] == 3 and config["device"] == "cpu"
+    assert set(config["versions"]) == {"python", "torch", "gymnasium", "mujoco", "numpy"}
+    assert config["phases"]["collect"]["total_steps"] == 600
+    for k, task in enumerate([0.0, np.pi / 2, np.pi]):
+        batch = sac.load_batch(point_run / "buffers" / f"task_{k:02d}.npz")
+        assert batch["obs"].shape == (600, 2) and batch["actions"].shape == (600, 2)
+        meta = json.loads((point_run / "buffers" / f"task_{k:02d}.json").read_text())
+        assert meta["task"] == pytest.approx(task) and meta["steps"] == 600 and meta["seed"] == 3
+        assert meta["env_id"] == "bmrl/PointGoal-v0"
+        curve = np.loadtxt(point_run / "curves" / f"task_{k:02d}.csv", delimiter=",", skiprows=1)
+        np.testing.assert_array_equal(curve[:, 0], [300, 600])
+    assert "collect" in json.loads((point_run / "phases.json").read_text())
+    assert not list(point_run.rglob("*.tmp"))
+
+
+def test_collect_again_into_the_same_run_resumes_without_rewriting(point_run):
+    before = {p: p.stat().st_mtime_ns for p in point_run.rglob("*.npz")}
+    result = invoke("collect", "point", "--preset", "smoke", "--seed", "3", "--out", point_run)
+    assert result.exit_code == 0 and "already done" in result.output
+    assert {p: p.stat().st_mtime_ns for p in point_run.rglob("*.npz")} == before
+
+
+def test_collect_halfcheetah_smoke(tmp_path):
+    result = invoke("collect", "halfcheetah", "--mdps", "4", "--preset", "smoke", "--out", tmp_path / "hc")
+    assert result.exit_code == 0, result.output
+    config = json.loads((tmp_path / "hc" / "config.json").read_text())
+    np.testing.assert_allclose(config["train_tasks"], [0, 0.5, 1.0, 1.5])
+    batch = sac.load_batch(tmp_path / "hc" / "buffers" / "task_03.npz")
+    assert batch["obs"].shape == (800, 17) and batch["actions"].shape == (800, 6)
+    assert batch["truncations"].sum() == 4  # 200-step episodes
+
+
+def test_bad_input_is_one_line_and_exit_2(tmp_path, point_run):
+    assert_bad_input(invoke("collect", "walker"), "unknown family")
+    assert_bad_input(invoke("collect", "point", "--mdps", "0"), "--mdps must be at least 1")
+    assert_bad_input(invoke("collect", "point", "--preset", "huge"), "unknown preset")
+    # a folder that holds something else is left alone
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "notes.txt").write_text("mine")
+    assert_bad_input(invoke("collect", "point", "--out", other), "not a bmrl run")
+    assert (other / "notes.txt").read_text() == "mine" and len(list(other.iterdir())) == 1
+    # a run of another family is not overwritten
+    before = (point_run / "config.json").read_text()
+    assert_bad_input(invoke("collect", "hopper", "--out", point_run), "holds another run")
+    assert (point_run / "config.json").read_text() == before
+    # a folder that cannot be created
+    assert_bad_input(invoke("collect", "point", "--out", other / "notes.txt" / "run"), "cannot write")

@@ -1,0 +1,174 @@
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import envs
+import sac
+
+ROOT = Path(__file__).resolve().parents[1]
+POINT = envs.FAMILIES["point"].env_id
+
+
+def task_slice(batched: sac.SAC, k: int) -> dict[str, torch.Tensor]:
+    """Agent k's weights from the batched model, laid out as a lone (K = 1) agent's."""
+    out = {}
+    for name, value in batched.state_dict().items():
+        if name.startswith("critic"):  # twin critics: member q*K + k
+            out[name] = value.view(2, batched.k, *value.shape[1:])[:, k]
+        elif name.startswith("actor.action_"):
+            out[name] = value
+        else:
+            out[name] = value[k:k + 1]
+    return out
+
+
+def random_buffer(k, n, obs_dim, act_dim, seed=0):
+    rng = np.random.default_rng(seed)
+    batches = [{"obs": rng.normal(size=(n, obs_dim)), "actions": rng.uniform(-1, 1, (n, act_dim)),
+                "rewards": rng.normal(size=n), "next_obs": rng.normal(size=(n, obs_dim)),
+                "terminations": (rng.uniform(size=n) < 0.1).astype(float), "truncations": np.zeros(n)}
+               for _ in range(k)]
+    return sac.ReplayBuffer.from_batches(batches)
+
+
+def test_agent_k_of_the_batched_model_updates_like_a_lone_agent():
+    config = replace(sac.SACConfig(), hidden=32, batch_size=16)
+    k, obs_dim, act_dim = 3, 5, 2
+    batched = sac.SAC(k, obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim), config)
+    with torch.no_grad():  # distinct temperatures, so a mix-up between tasks would show
+        batched.log_alpha.copy_(torch.tensor([-1.0, 0.0, 0.5]).view(3, 1, 1))
+    lones = []
+    for j in range(k):
+        lone = sac.SAC(1, obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim), config)
+        lone.load_state_dict(task_slice(batched, j))
+        lones.append(lone)
+    buffer = random_buffer(k, 200, obs_dim, act_dim)
+    for _ in range(5):
+        batch = buffer.sample(config.batch_size)
+        losses = batched.update(batch)
+        for j, lone in enumerate(lones):
+            lone_losses = lone.update({key: value[j:j + 1] for key, value in batch.items()})
+            torch.testing.assert_close(lone_losses["q_loss"], losses["q_loss"][j:j + 1])
+    for j, lone in enumerate(lones):
+        for name, value in task_slice(batched, j).items():
+            torch.testing.assert_close(lone.state_dict()[name], value, rtol=1e-5, atol=1e-6, msg=name)
+    # and the agents did move
+    assert not torch.allclose(task_slice(batched, 0)["actor.net.0.weight"],
+                              task_slice(batched, 1)["actor.net.0.weight"])
+
+
+def test_terminations_stop_bootstrapping_and_truncations_do_not():
+    config = replace(sac.SACConfig(), hidden=16, batch_size=8, gamma=0.5)
+    agent = sac.SAC(1, 2, 1, -np.ones(1), np.ones(1), config)
+    buffer = random_buffer(1, 8, 2, 1)
+    batch = buffer.sample(8)
+    batch["terminations"] = torch.ones_like(batch["terminations"])
+    batch["rewards"] = torch.full_like(batch["rewards"], 3.0)
+    q = agent.critic(batch["obs"], batch["actions"])
+    expected = (q - 3.0).pow(2).mean(dim=(2, 3)).sum(0)  # no bootstrap at all
+    torch.testing.assert_close(agent.update(batch)["q_loss"], expected.detach())
+
+
+def collect_point(k, steps, learning_starts, seed=0, **overrides):
+    settings = {"hidden": 32, "batch_size": 64, **overrides}
+    config = replace(sac.SACConfig(), total_steps=steps, learning_starts=learning_starts,
+                     eval_every=steps, **settings)
+    kwargs = [{"goal_angle": a} for a in np.linspace(0, np.pi, k)]
+    return sac.train_online(POINT, kwargs, config, seed=seed)
+
+
+def test_online_buffer_holds_no_reset_step_and_marks_episode_ends():
+    _, buffer, curve = collect_point(k=2, steps=95, learning_starts=95)
+    assert curve.shape == (1, 3)
+    for k in range(2):
+        batch = buffer.to_numpy(k)
+        assert batch["obs"].shape == (95, 2) and batch["rewards"].shape == (95,)
+        ends = np.flatnonzero(batch["truncations"])
+        np.testing.assert_array_equal(ends, [29, 59, 89])  # 30-step episodes
+        assert batch["terminations"].sum() == 0
+        for t in range(94):
+            if t in ends:  # the next row starts a new episode at the origin ...
+                np.testing.assert_array_equal(batch["obs"][t + 1], [0, 0])
+                # ... and the stored next_obs is the true last position, not the reset one
+                assert np.linalg.norm(batch["next_obs"][t]) > 0
+            else:
+                np.testing.assert_array_equal(batch["obs"][t + 1], batch["next_obs"][t])
+        # rewards are those of the stored transitions
+        goal = 10 * np.array([np.cos(np.pi * k), np.sin(np.pi * k)])
+        np.testing.assert_allclose(batch["rewards"], -np.linalg.norm(batch["next_obs"] - goal, axis=1),
+                                   rtol=1e-5)
+
+
+def test_terminal_steps_of_hopper_are_stored_as_terminations():
+    config = replace(sac.SACConfig(), total_steps=300, learning_starts=300, eval_every=300, hidden=16)
+    _, buffer, _ = sac.train_online(envs.FAMILIES["hopper"].env_id, [{"target_velocity": 1.0}], config)
+    batch = buffer.to_numpy(0)
+    ends = np.flatnonzero(batch["terminations"])
+    assert len(ends) >= 3 and batch["truncations"].sum() == 0  # a random hopper falls within 300 steps
+    for t in ends[ends < 299]:
+        assert not np.allclose(batch["obs"][t + 1], batch["next_obs"][t])
+
+
+def test_sac_beats_random_on_the_toy():
+    agent, _, curve = collect_point(k=1, steps=2500, learning_starts=300, hidden=64, batch_size=128)
+    env = envs.FAMILIES["point"].make(0.0)
+    rng = np.random.default_rng(0)
+    random_returns = []
+    for episode in range(10):
+        env.reset(seed=episode)
+        random_returns.append(sum(env.step(rng.uniform(-1, 1, 2))[1] for _ in range(30)))
+    # optimal is about -45 (move 1 straight to the goal), random about -290
+    assert np.mean(random_returns) < -250
+    assert curve[-1, 1] > -120, curve
+
+
+def test_batch_file_roundtrip_and_rejections(tmp_path):
+    buffer = random_buffer(1, 50, 3, 2)
+    batch = buffer.to_numpy(0)
+    sac.save_batch(tmp_path / "b.npz", batch)
+    loaded = sac.load_batch(tmp_path / "b.npz")
+    assert set(loaded) == set(sac.BUFFER_KEYS)
+    for key in sac.BUFFER_KEYS:
+        np.testing.assert_array_equal(loaded[key], batch[key])
+        assert loaded[key].dtype == np.float32
+    batch["rewards"][3] = np.nan
+    sac.save_batch(tmp_path / "nan.npz", batch)
+    with pytest.raises(ValueError, match="NaN"):
+        sac.load_batch(tmp_path / "nan.npz")
+    np.savez(tmp_path / "short.npz", obs=batch["obs"])
+    with pytest.raises(ValueError, match="missing"):
+        sac.load_batch(tmp_path / "short.npz")
+
+
+def test_agent_weights_roundtrip_and_damaged_file(tmp_path):
+    config = replace(sac.SACConfig(), hidden=16)
+    agent = sac.SAC(2, 3, 1, -2 * np.ones(1), 2 * np.ones(1), config)
+    sac.save_agent(agent, tmp_path / "a.safetensors")
+    loaded = sac.load_agent(tmp_path / "a.safetensors")
+    obs = np.random.default_rng(0).normal(size=(2, 3))
+    np.testing.assert_allclose(loaded.act(obs, deterministic=True), agent.act(obs, deterministic=True))
+    data = (tmp_path / "a.safetensors").read_bytes()
+    (tmp_path / "cut.safetensors").write_bytes(data[: len(data) // 2])
+    with pytest.raises(ValueError, match="not a readable"):
+        sac.load_agent(tmp_path / "cut.safetensors")
+
+
+def test_sac_runs_copied_alone(tmp_path):
+    (tmp_path / "sac.py").write_text((ROOT / "sac.py").read_text())
+    run = lambda *args: subprocess.run([sys.executable, "sac.py", *args], cwd=tmp_path,  # noqa: E731
+                                       capture_output=True, text=True, timeout=300)
+    result = run("--help")
+    assert result.returncode == 0 and "--update-ratio" in result.stdout
+    result = run("--env-id", "Pendulum-v1", "--total-steps", "300", "--learning-starts", "200",
+                 "--eval-every", "300", "--hidden", "16", "--batch-size", "32", "--out", "o")
+    assert result.returncode == 0, result.stderr
+    assert (tmp_path / "o" / "task_00.npz").exists() and (tmp_path / "o" / "curve.csv").exists()
+    result = run("--env-id", "Pendulum-v1", "--buffers", "o/task_00.npz", "--updates", "50",
+                 "--hidden", "16", "--batch-size", "32", "--out", "b")
+    assert result.returncode == 0, result.stderr
+    assert "eval return per MDP" in result.stdout
