@@ -19,6 +19,7 @@ from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
+import report
 import torch
 import typer
 from rich import box
@@ -33,8 +34,10 @@ from rich.progress import (
 )
 from rich.table import Table
 
+import bcq
 import envs
 import sac
+import tiMe
 
 app = typer.Typer(help="Pre-train RL policies from existing data of many MDPs (tiMe).",
                   no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False)
@@ -54,35 +57,93 @@ def fail(message: str) -> None:
 
 # --------------------------------------------------------------------------- presets
 
-# Budgets per preset and family. `smoke` runs in seconds (tests); `default` is sized for a 2-core
-# CPU; `paper` keeps the paper's budgets (appendix B, rlkit SAC) and is meant for a GPU.
+# Budgets per preset and family, as overrides of each algorithm file's config. `smoke` runs in
+# seconds (tests); `default` is sized for a 2-core CPU; `paper` keeps the paper's budgets and
+# network sizes (appendix B, rlkit SAC, Fujimoto's BCQ) and is meant for a GPU.
+SMALL_TIME = dict(embedding_dim=8, encoder_width=32, state_action_width=32, state_action_dim=16,
+                  model_width=8, q_width=32, generator_layers=2, generator_width=32,
+                  perturbation_layers=2, perturbation_width=32, batch_per_task=16)
+SMALL_BCQ = dict(hidden1=32, hidden2=32, vae_hidden=32, batch_size=64)
+PAPER_TIME = {
+    "point": dict(),  # TiMeConfig's defaults are the toy's sizes
+    "hopper": dict(embedding_dim=8, encoder_layers=3, encoder_width=256, state_action_layers=4,
+                   state_action_width=16, state_action_dim=8, model_layers=2, model_width=4,
+                   q_layers=8, q_width=128, batch_per_task=2),
+    "halfcheetah": dict(embedding_dim=64, encoder_layers=7, encoder_width=512, state_action_layers=7,
+                        state_action_width=512, state_action_dim=64, model_layers=1, model_width=64,
+                        q_layers=8, q_width=512, generator_layers=7, generator_width=750,
+                        perturbation_layers=7, perturbation_width=400, batch_per_task=2),
+}
 PRESETS: dict[str, dict[str, dict]] = {
     "smoke": {
-        "point": {"sac": dict(total_steps=600, learning_starts=200, hidden=32, batch_size=64,
-                              eval_every=300)},
-        "hopper": {"sac": dict(total_steps=1_000, learning_starts=500, hidden=32, batch_size=64,
-                               eval_every=500)},
-        "halfcheetah": {"sac": dict(total_steps=800, learning_starts=400, hidden=32,
-                                    batch_size=64, eval_every=400)},
+        "point": dict(
+            collect=dict(total_steps=600, learning_starts=200, hidden=32, batch_size=64, eval_every=300),
+            teacher=dict(hidden=32, batch_size=64), teacher_updates=300,
+            batch_sac=dict(hidden=32, batch_size=64), batch_sac_updates=300,
+            distill=dict(SMALL_TIME, updates=300), episodes=1),
+        "hopper": dict(
+            collect=dict(total_steps=1_000, learning_starts=500, hidden=32, batch_size=64, eval_every=500),
+            teacher=dict(SMALL_BCQ, updates=200),
+            batch_sac=dict(hidden=32, batch_size=64), batch_sac_updates=200,
+            distill=dict(SMALL_TIME, updates=200), episodes=1),
+        "halfcheetah": dict(
+            collect=dict(total_steps=800, learning_starts=400, hidden=32, batch_size=64, eval_every=400),
+            teacher=dict(SMALL_BCQ, updates=200),
+            batch_sac=dict(hidden=32, batch_size=64), batch_sac_updates=200,
+            distill=dict(SMALL_TIME, updates=200), episodes=1),
     },
     "default": {
-        "point": {"sac": dict(total_steps=3_000, learning_starts=300, hidden=64, batch_size=128,
-                              eval_every=500)},
-        "hopper": {"sac": dict(total_steps=40_000, learning_starts=5_000, hidden=128,
-                               update_ratio=0.5, eval_every=5_000)},
-        "halfcheetah": {"sac": dict(total_steps=30_000, learning_starts=2_000, hidden=128,
-                                    update_ratio=0.5, eval_every=2_000)},
+        "point": dict(
+            collect=dict(total_steps=3_000, learning_starts=300, hidden=64, batch_size=128, eval_every=500),
+            teacher=dict(hidden=64, batch_size=128), teacher_updates=3_000,
+            batch_sac=dict(hidden=64, batch_size=128), batch_sac_updates=3_000,
+            distill=dict(updates=3_000, batch_per_task=64), episodes=3),
+        "hopper": dict(
+            collect=dict(total_steps=40_000, learning_starts=5_000, hidden=128, update_ratio=0.5,
+                         eval_every=5_000),
+            teacher=dict(hidden1=128, hidden2=128, vae_hidden=128, updates=10_000),
+            batch_sac=dict(hidden=128), batch_sac_updates=10_000,
+            distill=dict(PAPER_TIME["hopper"], updates=10_000, batch_per_task=4), episodes=2),
+        "halfcheetah": dict(
+            collect=dict(total_steps=30_000, learning_starts=2_000, hidden=128, update_ratio=0.5,
+                         eval_every=2_000),
+            teacher=dict(hidden1=128, hidden2=128, vae_hidden=128, updates=10_000),
+            batch_sac=dict(hidden=128), batch_sac_updates=10_000,
+            distill=dict(embedding_dim=64, encoder_layers=2, encoder_width=128, q_layers=3, q_width=128,
+                         updates=10_000, batch_per_task=4), episodes=2),
     },
     "paper": {
-        "point": {"sac": dict(total_steps=10_000, learning_starts=1_000, eval_every=1_000)},
-        "hopper": {"sac": dict(total_steps=1_000_000, learning_starts=1_000, eval_every=10_000)},
-        "halfcheetah": {"sac": dict(total_steps=60_000, learning_starts=1_000, eval_every=2_000)},
+        "point": dict(
+            collect=dict(total_steps=10_000, learning_starts=1_000, eval_every=1_000),
+            teacher=dict(), teacher_updates=10_000, batch_sac=dict(), batch_sac_updates=10_000,
+            distill=dict(updates=20_000), episodes=5),
+        "hopper": dict(
+            collect=dict(total_steps=1_000_000, learning_starts=1_000, eval_every=10_000),
+            teacher=dict(updates=100_000), batch_sac=dict(), batch_sac_updates=100_000,
+            distill=dict(PAPER_TIME["hopper"], updates=200_000), episodes=5),
+        "halfcheetah": dict(
+            collect=dict(total_steps=60_000, learning_starts=1_000, eval_every=2_000),
+            teacher=dict(updates=50_000), batch_sac=dict(), batch_sac_updates=50_000,
+            distill=dict(PAPER_TIME["halfcheetah"], updates=200_000), episodes=5),
     },
 }
 
 
-def sac_config(preset: str, family: str) -> sac.SACConfig:
-    return replace(sac.SACConfig(), **PRESETS[preset][family]["sac"])
+def phase_settings(preset: str, family: str) -> dict:
+    """Every setting of every phase, as stored in a run's config.json."""
+    p = PRESETS[preset][family]
+    if family == "point":  # the toy's phase 1 is Batch SAC per MDP (paper section 5.1)
+        teacher = {"kind": "batch_sac", "updates": p["teacher_updates"],
+                   "sac": asdict(replace(sac.SACConfig(), **p["teacher"]))}
+    else:
+        teacher = {"kind": "bcq", "bcq": asdict(replace(bcq.BCQConfig(), **p["teacher"]))}
+    return {
+        "collect": asdict(replace(sac.SACConfig(), **p["collect"])),
+        "extract": {"teacher": teacher, "batch_sac": {
+            "updates": p["batch_sac_updates"], "sac": asdict(replace(sac.SACConfig(), **p["batch_sac"]))}},
+        "distill": asdict(replace(tiMe.TiMeConfig(), **p["distill"])),
+        "evaluate": {"episodes": p["episodes"]},
+    }
 
 
 # --------------------------------------------------------------------------- run directories
@@ -160,7 +221,7 @@ def prepare_run(family: str, mdps: int | None, preset: str, seed: int, device: s
         "bmrl_run": 1, "family": family, "env_id": fam.env_id, "parameter": fam.parameter,
         "mdps": n, "train_tasks": fam.train_tasks(n), "test_tasks": list(fam.test_tasks),
         "preset": preset, "seed": seed, "device": device, "versions": versions(),
-        "phases": {"collect": asdict(sac_config(preset, family))},
+        "phases": phase_settings(preset, family),
     }
     if out.exists() and not out.is_dir():
         raise BadInput(f"--out {out} exists and is not a folder")
@@ -221,6 +282,219 @@ def collect_phase(run: Path, config: dict, progress: Progress) -> None:
     mark_done(run, "collect", time.perf_counter() - start)
 
 
+def env_spaces(config: dict) -> tuple[int, int, float]:
+    env = gym.make(config["env_id"])
+    return env.observation_space.shape[0], env.action_space.shape[0], float(env.action_space.high[0])
+
+
+def load_buffers(run: Path, config: dict) -> list[dict[str, np.ndarray]]:
+    """The run's K batches, checked against the family's env: BadInput if anything is off."""
+    if "collect" not in phases_done(run):
+        raise BadInput(f"{run} has no complete buffers: run `bmrl collect` first")
+    obs_dim, act_dim, _ = env_spaces(config)
+    batches = []
+    for k in range(config["mdps"]):
+        path = run / "buffers" / f"task_{k:02d}.npz"
+        try:
+            batch = sac.load_batch(path)
+        except ValueError as e:
+            raise BadInput(str(e)) from None
+        for key, dim in (("obs", obs_dim), ("next_obs", obs_dim), ("actions", act_dim)):
+            if batch[key].ndim != 2 or batch[key].shape[1] != dim:
+                raise BadInput(f"{path}: {key} has shape {batch[key].shape}, but {config['env_id']} "
+                               f"needs {dim} columns")
+        batches.append(batch)
+    return batches
+
+
+def require(run: Path, phase: str, command: str) -> None:
+    if phase not in phases_done(run):
+        raise BadInput(f"{run} has no {phase} phase yet: run `bmrl {command} {run}` first")
+
+
+def load_weights(loader, path: Path, device: str):
+    try:
+        return loader(path, device)
+    except (OSError, ValueError) as e:
+        raise BadInput(str(e).splitlines()[0]) from None
+
+
+def bar_updater(progress: Progress, bar, unit: str = "updates/s"):
+    def on_progress(step: int, info: dict) -> None:
+        progress.update(bar, completed=step, status=f"{info['ups']:.0f} {unit}")
+    return on_progress
+
+
+def batch_sac(batches, settings: dict, max_action: float, seed: int, device: str, progress, bar,
+              on_chunk=None, chunks: int = 1) -> sac.SAC:
+    """Batch SAC (paper section 5.1): one agent per given batch, trained with no env at all."""
+    torch.manual_seed(seed)
+    cfg = sac.SACConfig(**settings["sac"])
+    buffer = sac.ReplayBuffer.from_batches(batches, device)
+    agent = sac.SAC(buffer.k, batches[0]["obs"].shape[1], buffer.act_dim, -max_action, max_action, cfg).to(device)
+    tick, done = bar_updater(progress, bar), 0
+    for chunk in range(1, chunks + 1):
+        n = settings["updates"] * chunk // chunks - done
+        sac.train_batch(agent, buffer, n, lambda u, info, base=done: tick(base + u, info))
+        done += n
+        if on_chunk:
+            on_chunk(done, agent)
+    return agent
+
+
+def extract_phase(run: Path, config: dict, progress: Progress) -> None:
+    """Phase 1: a teacher per MDP (BCQ; Batch SAC for the toy) and the Batch SAC baseline."""
+    if "extract" in phases_done(run):
+        console.print("extract: already done")
+        return
+    start = time.perf_counter()
+    batches = load_buffers(run, config)
+    _, _, max_action = env_spaces(config)
+    settings, seed, device = config["phases"]["extract"], config["seed"], config["device"]
+    for folder in ("teachers", "baselines", "curves"):
+        (run / folder).mkdir(exist_ok=True)
+    teacher = settings["teacher"]
+    if teacher["kind"] == "bcq":
+        cfg = bcq.BCQConfig(**teacher["bcq"])
+        bar = progress.add_task("extract: BCQ teachers", total=cfg.updates, status="")
+        agent = bcq.train(batches, max_action, cfg, seed + 1, device, bar_updater(progress, bar))
+        bcq.save_agent(agent, run / "teachers" / "teachers.safetensors")
+    else:
+        bar = progress.add_task("extract: Batch SAC teachers", total=teacher["updates"], status="")
+        agent = batch_sac(batches, teacher, max_action, seed + 1, device, progress, bar)
+        sac.save_agent(agent, run / "teachers" / "teachers.safetensors")
+
+    # The baseline that shows MDP mis-identification: Batch SAC on all batches merged, no task
+    # information. Every tenth of training, its value estimate at each train task's first state
+    # is set against the discounted return it actually gets there.
+    merged = {key: np.concatenate([b[key] for b in batches]) for key in sac.BUFFER_KEYS}
+    env_kwargs = [{config["parameter"]: task} for task in config["train_tasks"]]
+    rows = ["updates,task,value_estimate,discounted_return,return"]
+
+    def value_check(updates: int, agent: sac.SAC) -> None:
+        result = tiMe.run_episodes(tiMe.FixedPolicy(lambda o: agent.act(o, deterministic=True)),
+                                   config["env_id"], env_kwargs, 1, seed + 30_000, agent.config.gamma)
+        first_states = np.stack([t[0] for t in result["trajectories"]])
+        for task, value, disc, ret in zip(config["train_tasks"], agent.value(first_states),
+                                          result["discounted_returns"][:, 0], result["returns"][:, 0]):
+            rows.append(f"{updates},{task:.6g},{value:.6g},{disc:.6g},{ret:.6g}")
+
+    bar = progress.add_task("extract: Batch SAC (merged)", total=settings["batch_sac"]["updates"], status="")
+    baseline = batch_sac([merged], settings["batch_sac"], max_action, seed + 2, device, progress, bar,
+                         value_check, chunks=10)
+    sac.save_agent(baseline, run / "baselines" / "batch_sac.safetensors")
+    write_text(run / "curves" / "batch_sac_value.csv", "\n".join(rows) + "\n")
+    mark_done(run, "extract", time.perf_counter() - start)
+
+
+def distill_phase(run: Path, config: dict, progress: Progress) -> None:
+    """Phase 2: tiMe distils the teachers into Q_S (G_S, xi_S) with the set encoder f and E, P."""
+    if "distill" in phases_done(run):
+        console.print("distill: already done")
+        return
+    require(run, "extract", "extract")
+    start = time.perf_counter()
+    batches = load_buffers(run, config)
+    _, _, max_action = env_spaces(config)
+    teachers = load_weights(tiMe.load_teachers, run / "teachers" / "teachers.safetensors", config["device"])
+    cfg = tiMe.TiMeConfig(**config["phases"]["distill"])
+    bar = progress.add_task("distill: tiMe", total=cfg.updates, status="")
+    model = tiMe.train(batches, teachers, max_action, cfg, config["seed"] + 3, config["device"],
+                       bar_updater(progress, bar))
+    (run / "model").mkdir(exist_ok=True)
+    tiMe.save_model(model, run / "model" / "time.safetensors")
+    mark_done(run, "distill", time.perf_counter() - start)
+
+
+def evaluation_tasks(config: dict, tasks: list[float] | None) -> list[float]:
+    fam = envs.FAMILIES[config["family"]]
+    if tasks:
+        outside = [t for t in tasks if not fam.contains(t)]
+        if outside:
+            raise BadInput(f"task {outside[0]:g} is outside {fam.name}'s interval [{fam.low:g}, {fam.high:g}]")
+        return list(tasks)
+    return sorted(set(config["train_tasks"]) | set(config["test_tasks"]))
+
+
+def evaluate_phase(run: Path, config: dict, progress: Progress, tasks: list[float] | None = None,
+                   episodes: int | None = None) -> list[dict]:
+    """Zero-shot evaluation of tiMe and the baselines; merges its records into eval/results.json."""
+    require(run, "distill", "distill")
+    start = time.perf_counter()
+    tasks = evaluation_tasks(config, tasks)
+    episodes = episodes or config["phases"]["evaluate"]["episodes"]
+    device, seed, train_tasks = config["device"], config["seed"] + 40_000, config["train_tasks"]
+    obs_dim, act_dim, max_action = env_spaces(config)
+    model = load_weights(tiMe.load_model, run / "model" / "time.safetensors", device)
+    baseline = load_weights(sac.load_agent, run / "baselines" / "batch_sac.safetensors", device)
+    teachers = load_weights(tiMe.load_teachers, run / "teachers" / "teachers.safetensors", device).agent
+    rng = np.random.default_rng(seed)
+    seen = [t for t in tasks if any(np.isclose(t, train_tasks))]
+    teacher_rows = [int(np.argmin(np.abs(np.asarray(train_tasks) - t))) for t in seen]
+
+    def teacher_act(obs):  # teacher k acts in the env of train task k
+        full = np.zeros((teachers.k, obs_dim), dtype=np.float32)
+        full[teacher_rows] = obs
+        actions = teachers.act(full, deterministic=True) if isinstance(teachers, sac.SAC) else teachers.act(full)
+        return actions[teacher_rows]
+
+    methods = {
+        "tiMe": (tiMe.ZeroShotAgent(model, len(tasks)), tasks),
+        "teacher": (tiMe.FixedPolicy(teacher_act), seen),
+        "batch_sac": (tiMe.FixedPolicy(lambda o: baseline.act(o, deterministic=True)), tasks),
+        "random": (tiMe.FixedPolicy(lambda o: rng.uniform(-max_action, max_action, (len(o), act_dim))), tasks),
+    }
+    bar = progress.add_task("evaluate", total=len(methods), status="")
+    records, trajectories = [], {}
+    for method, (policy, method_tasks) in methods.items():
+        progress.update(bar, status=method)
+        if not method_tasks:
+            progress.advance(bar)
+            continue
+        env_kwargs = [{config["parameter"]: t} for t in method_tasks]
+        result = tiMe.run_episodes(policy, config["env_id"], env_kwargs, episodes, seed)
+        for i, task in enumerate(method_tasks):
+            returns = result["returns"][i]
+            record = {"method": method, "task": float(task),
+                      "split": "train" if any(np.isclose(task, train_tasks)) else "test",
+                      "episodes": episodes, "return_mean": float(returns.mean()),
+                      "return_std": float(returns.std()), "returns": returns.tolist(),
+                      "discounted_return_mean": float(result["discounted_returns"][i].mean())}
+            if "mean_velocity" in result:
+                record["mean_velocity"] = float(result["mean_velocity"][i].mean())
+            if method == "batch_sac":
+                record["value_estimate"] = float(baseline.value(result["trajectories"][i][:1])[0])
+            records.append(record)
+            if obs_dim == 2:  # the toy's trajectories are positions, worth a picture
+                trajectories[f"{method}/{task:.6g}"] = result["trajectories"][i]
+        progress.advance(bar)
+    (run / "eval").mkdir(exist_ok=True)
+    results_path = run / "eval" / "results.json"
+    old = json.loads(results_path.read_text()) if results_path.exists() else []
+    fresh = {(r["method"], round(r["task"], 9)) for r in records}
+    merged = [r for r in old if (r["method"], round(r["task"], 9)) not in fresh] + records
+    write_json(results_path, sorted(merged, key=lambda r: (r["method"], r["task"])))
+    if trajectories:
+        tmp = run / "eval" / "trajectories.npz.tmp"
+        with open(tmp, "wb") as f:
+            np.savez(f, **trajectories)
+        os.replace(tmp, run / "eval" / "trajectories.npz")
+    mark_done(run, "evaluate", time.perf_counter() - start)
+    return merged
+
+
+def results_table(run: Path) -> Table:
+    rows = report.score_rows(run)
+    table = Table(title=f"zero-shot returns: {run.name}", box=box.SIMPLE_HEAD)
+    for column in ("method", "task", "split", "return", "normalized"):
+        table.add_column(column, justify="right" if column in ("task", "return", "normalized") else "left")
+    for row in rows:
+        norm = "" if row["normalized"] is None else f"{row['normalized']:.2f}"
+        table.add_row(row["method"], f"{row['task']:.4g}", row["split"],
+                      f"{row['return_mean']:.1f} ± {row['return_std']:.1f}", norm)
+    return table
+
+
 # --------------------------------------------------------------------------- commands
 
 
@@ -256,6 +530,102 @@ def collect(
     except BadInput as e:
         fail(str(e))
     console.print(f"buffers in {run / 'buffers'}")
+
+
+def open_run(run: Path) -> dict:
+    if not run.is_dir():
+        raise BadInput(f"{run} is not a folder")
+    config = read_run(run)
+    if config["family"] not in envs.FAMILIES:
+        raise BadInput(f"{run}: unknown family {config['family']!r} in config.json")
+    return config
+
+
+@app.command()
+def extract(run: Path = typer.Argument(..., help="a run folder with buffers")) -> None:
+    """Phase 1: teachers per MDP (BCQ, or Batch SAC for the toy) and the Batch SAC baseline."""
+    try:
+        config = open_run(run)
+        with progress_display() as progress:
+            extract_phase(run, config, progress)
+    except BadInput as e:
+        fail(str(e))
+    console.print(f"teachers in {run / 'teachers'}")
+
+
+@app.command()
+def distill(run: Path = typer.Argument(..., help="a run folder with teachers")) -> None:
+    """Phase 2: distil the teachers into one tiMe model conditioned on an inferred MDP embedding."""
+    try:
+        config = open_run(run)
+        with progress_display() as progress:
+            distill_phase(run, config, progress)
+    except BadInput as e:
+        fail(str(e))
+    console.print(f"model in {run / 'model'}")
+
+
+@app.command()
+def evaluate(
+    run: Path = typer.Argument(..., help="a run folder with a distilled model"),
+    task: list[float] = typer.Option(None, "--task", help="task value(s) to test (default: train and test tasks)"),
+    episodes: int = typer.Option(None, help="episodes per task (default: the preset's)"),
+) -> None:
+    """Zero-shot evaluation: tiMe, each MDP's teacher, Batch SAC on merged data, random."""
+    try:
+        config = open_run(run)
+        if episodes is not None and episodes < 1:
+            raise BadInput(f"--episodes must be at least 1, got {episodes}")
+        with progress_display() as progress:
+            evaluate_phase(run, config, progress, task, episodes)
+    except BadInput as e:
+        fail(str(e))
+    console.print(results_table(run))
+
+
+@app.command("report")
+def report_command(run: Path = typer.Argument(..., help="a run folder with eval/results.json")) -> None:
+    """Results table and figures (PNG in RUN/plots) from a run's files."""
+    try:
+        open_run(run)
+        require(run, "evaluate", "evaluate")
+        paths = report.make_plots(run)
+    except BadInput as e:
+        fail(str(e))
+    console.print(results_table(run))
+    for path in paths:
+        console.print(f"wrote {path}")
+
+
+@app.command()
+def run(
+    family: str = typer.Argument("point", help="task family: point, hopper or halfcheetah"),
+    mdps: int = typer.Option(None, "--mdps", help="number of train MDPs (default: the family's)"),
+    preset: str = typer.Option("default", help="budget preset: smoke, default or paper"),
+    seed: int = typer.Option(0, help="random seed of every phase"),
+    device: str = typer.Option("auto", help="auto, cpu or cuda"),
+    out: Path = typer.Option(None, help="run folder (default: runs/<family>-n<N>-s<seed>-<time>); "
+                                        "an unfinished run there is resumed"),
+) -> None:
+    """The whole pipeline: collect -> extract -> distill -> evaluate -> report."""
+    try:
+        folder, config = prepare_run(family, mdps, preset, seed, device, out)
+        console.print(f"run folder: [bold]{folder}[/]  ({config['mdps']} MDPs, preset {preset}, "
+                      f"device {config['device']})")
+        with progress_display() as progress:
+            collect_phase(folder, config, progress)
+            extract_phase(folder, config, progress)
+            distill_phase(folder, config, progress)
+            if "evaluate" not in phases_done(folder):
+                evaluate_phase(folder, config, progress)
+        paths = report.make_plots(folder)
+    except BadInput as e:
+        fail(str(e))
+    console.print(results_table(folder))
+    walls = phases_done(folder)
+    console.print("wall time: " + ", ".join(f"{p} {v['wall_s']:.0f} s" for p, v in walls.items()))
+    for path in paths:
+        console.print(f"wrote {path}")
 
 
 if __name__ == "__main__":

@@ -26,6 +26,7 @@ import json
 import math
 import os
 import time
+import zipfile
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -184,14 +185,23 @@ class SAC(nn.Module):
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
-        """[K, obs] observations, one per MDP -> [K, act] actions."""
+        """[K * M, obs] observations, M consecutive rows per agent -> [K * M, act] actions
+        (one MDP per agent: M = 1; a lone agent on M envs: K = 1)."""
         device = self.log_alpha.device
-        obs_t = torch.as_tensor(obs, dtype=torch.float32, device=device).unsqueeze(1)
+        obs_t = torch.as_tensor(obs, dtype=torch.float32, device=device).view(self.k, -1, self.obs_dim)
         if deterministic:
             actions = self.actor.deterministic(obs_t)
         else:
-            actions, _ = self.actor.sample(obs_t, torch.randn(self.k, 1, self.act_dim, device=device))
-        return actions.squeeze(1).cpu().numpy()
+            actions, _ = self.actor.sample(obs_t, torch.randn(*obs_t.shape[:2], self.act_dim, device=device))
+        return actions.reshape(-1, self.act_dim).cpu().numpy()
+
+    @torch.no_grad()
+    def value(self, obs: np.ndarray) -> np.ndarray:
+        """The critics' estimate min(Q1, Q2)(s, pi(s)) of the deterministic policy, laid out as ``act``."""
+        device = self.log_alpha.device
+        obs_t = torch.as_tensor(obs, dtype=torch.float32, device=device).view(self.k, -1, self.obs_dim)
+        q = self.critic(obs_t, self.actor.deterministic(obs_t)).min(0).values
+        return q.reshape(-1).cpu().numpy()
 
 
 # --------------------------------------------------------------------------- replay buffer
@@ -259,11 +269,14 @@ def save_batch(path: str | Path, batch: dict[str, np.ndarray]) -> None:
 
 def load_batch(path: str | Path) -> dict[str, np.ndarray]:
     """Read one MDP's batch; refuses pickled objects, missing keys, ragged or non-finite data."""
-    with np.load(path, allow_pickle=False) as data:
-        missing = [key for key in BUFFER_KEYS if key not in data]
-        if missing:
-            raise ValueError(f"{path}: missing arrays {missing}")
-        batch = {key: np.asarray(data[key], dtype=np.float32) for key in BUFFER_KEYS}
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            missing = [key for key in BUFFER_KEYS if key not in data]
+            if missing:
+                raise ValueError(f"missing arrays {missing}")
+            batch = {key: np.asarray(data[key], dtype=np.float32) for key in BUFFER_KEYS}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+        raise ValueError(f"{path}: not a readable batch ({e})") from None
     n = len(batch["rewards"])
     if n == 0 or any(len(v) != n for v in batch.values()):
         raise ValueError(f"{path}: arrays are empty or of different lengths")

@@ -1,0 +1,152 @@
+"""Tables and figures from a run folder's files (only ``cli.py`` imports this).
+
+Reads ``eval/results.json``, ``eval/trajectories.npz`` and ``curves/`` and writes PNGs to
+``plots/``. Nothing here trains or acts: a report can be redrawn from the files alone.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+METHOD_ORDER = ["tiMe", "teacher", "oracle", "batch_sac", "bcq_merged", "random"]
+
+
+def load_results(run: Path) -> list[dict]:
+    path = run / "eval" / "results.json"
+    return json.loads(path.read_text()) if path.exists() else []
+
+
+def normalized_score(value: float, random: float, reference: float) -> float | None:
+    """(R - R_random) / (R_reference - R_random); None when the reference is no better than random."""
+    if reference - random <= 1e-9:
+        return None
+    return (value - random) / (reference - random)
+
+
+def score_rows(run: Path) -> list[dict]:
+    """One row per (method, task) with its normalized score. The reference is SAC trained from
+    scratch on that task (``oracle``) where the run has it, else the task's own teacher."""
+    records = load_results(run)
+    by_key = {(r["method"], round(r["task"], 9)): r for r in records}
+    rows = []
+    for record in records:
+        key = round(record["task"], 9)
+        random = by_key.get(("random", key))
+        reference = by_key.get(("oracle", key)) or by_key.get(("teacher", key))
+        score = None
+        if random and reference:
+            score = normalized_score(record["return_mean"], random["return_mean"], reference["return_mean"])
+        rows.append({**record, "normalized": score})
+    rank = {m: i for i, m in enumerate(METHOD_ORDER)}
+    return sorted(rows, key=lambda r: (rank.get(r["method"], len(rank)), r["task"]))
+
+
+def save(fig, path: Path) -> Path:
+    tmp = path.with_name(path.name + ".tmp")
+    fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path
+
+
+def plot_returns(run: Path, out: Path) -> Path | None:
+    """Mean return (± std over episodes) of every method on every evaluated task."""
+    rows = score_rows(run)
+    if not rows:
+        return None
+    tasks = sorted({r["task"] for r in rows})
+    methods = [m for m in METHOD_ORDER if any(r["method"] == m for r in rows)]
+    fig, ax = plt.subplots(figsize=(max(6, 1.2 * len(tasks) * len(methods) / 3), 4))
+    width = 0.8 / len(methods)
+    for j, method in enumerate(methods):
+        got = {r["task"]: r for r in rows if r["method"] == method}
+        xs = [i + j * width for i, t in enumerate(tasks) if t in got]
+        ax.bar(xs, [got[t]["return_mean"] for t in tasks if t in got], width,
+               yerr=[got[t]["return_std"] for t in tasks if t in got], label=method)
+    ax.set_xticks([i + 0.4 - width / 2 for i in range(len(tasks))], [f"{t:.3g}" for t in tasks])
+    ax.set_xlabel("task")
+    ax.set_ylabel("episode return")
+    ax.set_title(f"zero-shot returns ({run.name})")
+    ax.legend(fontsize=8)
+    return save(fig, out / "returns.png")
+
+
+def plot_sac_curves(run: Path, out: Path) -> Path | None:
+    """Phase 0's learning curves: the SAC that produced each MDP's batch."""
+    files = sorted((run / "curves").glob("task_*.csv"))
+    if not files:
+        return None
+    config = json.loads((run / "config.json").read_text())
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for path, task in zip(files, config["train_tasks"]):
+        curve = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+        ax.plot(curve[:, 0], curve[:, 1], label=f"{task:.3g}")
+    ax.set_xlabel("env steps")
+    ax.set_ylabel("eval return")
+    ax.set_title("SAC on each train MDP (phase 0)")
+    if len(files) <= 10:
+        ax.legend(fontsize=8, title=config["parameter"])
+    return save(fig, out / "sac_curves.png")
+
+
+def plot_trajectories(run: Path, out: Path) -> Path | None:
+    """Figure 2 (middle, right): where Batch SAC and tiMe go in each toy MDP."""
+    path = run / "eval" / "trajectories.npz"
+    if not path.exists():
+        return None
+    with np.load(path, allow_pickle=False) as data:
+        trajectories = {key: data[key] for key in data.files}
+    methods = [m for m in ("batch_sac", "tiMe", "teacher") if any(k.startswith(m + "/") for k in trajectories)]
+    fig, axes = plt.subplots(1, len(methods), figsize=(4.2 * len(methods), 4), squeeze=False)
+    for ax, method in zip(axes[0], methods):
+        for key, trajectory in trajectories.items():
+            if not key.startswith(method + "/"):
+                continue
+            angle = float(key.split("/")[1])
+            line, = ax.plot(trajectory[:, 0], trajectory[:, 1], "-", alpha=0.8)
+            ax.plot(10 * np.cos(angle), 10 * np.sin(angle), "x", color=line.get_color(), ms=10, mew=2)
+            ax.plot(trajectory[-1, 0], trajectory[-1, 1], "o", color=line.get_color(), mfc="none", ms=9)
+        ax.plot(0, 0, "ko")
+        circle = np.linspace(0, np.pi, 100)
+        ax.plot(10 * np.cos(circle), 10 * np.sin(circle), ":", color="grey", lw=0.8)
+        ax.set_aspect("equal")
+        ax.set_title(f"{method}: x goal, o final position")
+    return save(fig, out / "trajectories.png")
+
+
+def plot_batch_sac_value(run: Path, out: Path) -> Path | None:
+    """Figure 2 (left): Batch SAC's value estimate at the first state against what it earns."""
+    path = run / "curves" / "batch_sac_value.csv"
+    if not path.exists():
+        return None
+    data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+    tasks = sorted(set(data[:, 1]))
+    tiMe = {r["task"]: r["discounted_return_mean"] for r in load_results(run) if r["method"] == "tiMe"}
+    fig, axes = plt.subplots(1, len(tasks), figsize=(4 * len(tasks), 3.6), squeeze=False, sharey=True)
+    for ax, task in zip(axes[0], tasks):
+        rows = data[np.isclose(data[:, 1], task)]
+        ax.plot(rows[:, 0], rows[:, 2], "--", label="Batch SAC estimate Q(s0, π(s0))")
+        ax.plot(rows[:, 0], rows[:, 3], "-", label="Batch SAC actual discounted return")
+        near = [v for t, v in tiMe.items() if np.isclose(t, task, atol=1e-4)]
+        if near:
+            ax.axhline(near[0], color="green", ls=":", label="tiMe actual discounted return")
+        ax.set_title(f"task {task:.3g}")
+        ax.set_xlabel("Batch SAC updates")
+    axes[0, 0].set_ylabel("discounted return from s0")
+    axes[0, 0].legend(fontsize=7)
+    return save(fig, out / "batch_sac_value.png")
+
+
+def make_plots(run: Path) -> list[Path]:
+    out = run / "plots"
+    out.mkdir(exist_ok=True)
+    drawn = [plot(run, out) for plot in (plot_returns, plot_sac_curves, plot_trajectories, plot_batch_sac_value)]
+    return [p for p in drawn if p is not None]
