@@ -52,6 +52,7 @@ class TiMeConfig:
     updates: int = _doc(10_000, "gradient steps")
     batch_per_task: int = _doc(32, "transitions from every train MDP in each minibatch")
     lr: float = _doc(3e-4, "Adam learning rate")
+    cosine_decay: bool = _doc(False, "anneal the learning rate to zero over the updates (cosine)")
     context_size: int = _doc(1, "transitions in a context, for training and at test time")
     embedding_dim: int = _doc(32, "size of the inferred MDP embedding M")
     encoder_layers: int = _doc(1, "hidden layers of the set encoder f")
@@ -102,7 +103,11 @@ class ContextEncoder(nn.Module):
 
 
 class TiMe(nn.Module):
-    """f, E, P, Q_S and, for BCQ teachers, G_S and xi_S."""
+    """f, E, P, Q_S and, for BCQ teachers, G_S and xi_S.
+
+    Inputs are standardised with the train data's statistics and Q_S predicts standardised
+    values: teacher values are O(100) while the differences between actions that acting relies
+    on are O(1), and a regression on raw targets blurs exactly those differences."""
 
     def __init__(self, obs_dim: int, act_dim: int, max_action: float, config: TiMeConfig,
                  bcq_heads: bool, latent_dim: int = 0):
@@ -110,8 +115,12 @@ class TiMe(nn.Module):
         c = config
         self.obs_dim, self.act_dim, self.max_action, self.config = obs_dim, act_dim, float(max_action), c
         self.bcq_heads, self.latent_dim = bcq_heads, latent_dim
-        self.transition_dim = 2 * obs_dim + act_dim + 1
+        self.transition_dim = 2 * obs_dim + act_dim + 1  # (s, a, r, s')
         m = c.embedding_dim
+        self.register_buffer("transition_mean", torch.zeros(self.transition_dim))
+        self.register_buffer("transition_std", torch.ones(self.transition_dim))
+        self.register_buffer("q_mean", torch.zeros(()))
+        self.register_buffer("q_std", torch.ones(()))
         self.context_encoder = ContextEncoder(self.transition_dim, c)
         self.state_action_encoder = mlp(obs_dim + act_dim, c.state_action_width, c.state_action_layers,
                                         c.state_action_dim)
@@ -123,19 +132,38 @@ class TiMe(nn.Module):
             self.super_perturbation = mlp(obs_dim + act_dim + m, c.perturbation_width,
                                           c.perturbation_layers, act_dim)
 
+    def fit_normalization(self, transitions: torch.Tensor, teacher_q: torch.Tensor) -> None:
+        self.transition_mean.copy_(transitions.mean(0))
+        self.transition_std.copy_(transitions.std(0).clamp(min=1e-3))
+        self.q_mean.copy_(teacher_q.mean())
+        self.q_std.copy_(teacher_q.std().clamp(min=1e-3))
+
+    def normalize_obs(self, obs: torch.Tensor) -> torch.Tensor:
+        return (obs - self.transition_mean[: self.obs_dim]) / self.transition_std[: self.obs_dim]
+
+    def embed(self, context: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """M = f(context): [N, C, transition] (+ mask [N, C]) -> [N, embedding]."""
+        return self.context_encoder((context - self.transition_mean) / self.transition_std, mask)
+
+    def q_normalized(self, obs, actions, embedding):
+        return self.super_q(torch.cat([self.normalize_obs(obs), actions, embedding], -1))
+
     def q(self, obs, actions, embedding):
-        return self.super_q(torch.cat([obs, actions, embedding], -1))
+        return self.q_mean + self.q_std * self.q_normalized(obs, actions, embedding)
 
     def generate(self, obs, z, embedding):
-        return self.max_action * torch.tanh(self.super_generator(torch.cat([obs, z, embedding], -1)))
+        x = torch.cat([self.normalize_obs(obs), z, embedding], -1)
+        return self.max_action * torch.tanh(self.super_generator(x))
 
     def perturbation(self, obs, actions, embedding):
         limit = self.config.phi * self.max_action
-        return limit * torch.tanh(self.super_perturbation(torch.cat([obs, actions, embedding], -1)))
+        x = torch.cat([self.normalize_obs(obs), actions, embedding], -1)
+        return limit * torch.tanh(self.super_perturbation(x))
 
-    def predict(self, obs, actions, embedding):
-        """P(E(s, a), M) -> (s', r)."""
-        out = self.model(torch.cat([self.state_action_encoder(torch.cat([obs, actions], -1)), embedding], -1))
+    def predict_normalized(self, obs, actions, embedding):
+        """P(E(s, a), M) -> standardised (s', r)."""
+        features = self.state_action_encoder(torch.cat([self.normalize_obs(obs), actions], -1))
+        out = self.model(torch.cat([features, embedding], -1))
         return out[..., :-1], out[..., -1:]
 
 
@@ -206,18 +234,20 @@ ProgressFn = Callable[[int, dict], None]
 
 
 def loss_terms(model: TiMe, teachers: Teachers, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """The terms of L in Algorithm 1, each a mean over the minibatch."""
+    """The terms of L in Algorithm 1, each a mean over the minibatch (values and predictions of
+    s', r in standardised units)."""
     k, b = batch["obs"].shape[:2]
     flat = lambda x: x.reshape(k * b, -1)  # noqa: E731
     obs, actions = flat(batch["obs"]), flat(batch["actions"])
-    embedding = model.context_encoder(batch["context"].reshape(k * b, *batch["context"].shape[2:]))
-    next_obs_hat, reward_hat = model.predict(obs, actions, embedding)
+    embedding = model.embed(batch["context"].reshape(k * b, *batch["context"].shape[2:]))
+    next_obs_hat, reward_hat = model.predict_normalized(obs, actions, embedding)
+    mean, std, d = model.transition_mean, model.transition_std, model.obs_dim
     with torch.no_grad():
-        teacher_q = flat(teachers.q(batch["obs"], batch["actions"]))
+        teacher_q = (flat(teachers.q(batch["obs"], batch["actions"])) - model.q_mean) / model.q_std
     terms = {
-        "q": (model.q(obs, actions, embedding) - teacher_q).pow(2).mean(),
-        "next_obs": (next_obs_hat - flat(batch["next_obs"])).pow(2).sum(-1).mean(),
-        "reward": (reward_hat - flat(batch["rewards"])).pow(2).mean(),
+        "q": (model.q_normalized(obs, actions, embedding) - teacher_q).pow(2).mean(),
+        "next_obs": (next_obs_hat - (flat(batch["next_obs"]) - mean[-d:]) / std[-d:]).pow(2).sum(-1).mean(),
+        "reward": (reward_hat - (flat(batch["rewards"]) - mean[-d - 1]) / std[-d - 1]).pow(2).mean(),
     }
     if model.bcq_heads:
         z = bcq.sample_latent((k, b, model.latent_dim), obs.device)
@@ -241,7 +271,12 @@ def train(batches: list[dict[str, np.ndarray]], teachers: Teachers, max_action: 
     obs_dim, act_dim = batches[0]["obs"].shape[1], batches[0]["actions"].shape[1]
     latent_dim = teachers.agent.generator.latent_dim if teachers.is_bcq else 0
     model = TiMe(obs_dim, act_dim, max_action, config, teachers.is_bcq, latent_dim).to(device)
+    with torch.no_grad():
+        stats = sampler.sample(max(1, 20_000 // sampler.k), 1)
+        transitions = torch.cat([stats[key] for key in ("obs", "actions", "rewards", "next_obs")], -1)
+        model.fit_normalization(transitions.flatten(0, 1), teachers.q(stats["obs"], stats["actions"]).flatten())
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, config.updates) if config.cosine_decay else None
     start = time.perf_counter()
     for update in range(1, config.updates + 1):
         terms = loss_terms(model, teachers, sampler.sample(config.batch_per_task, config.context_size))
@@ -253,6 +288,8 @@ def train(batches: list[dict[str, np.ndarray]], teachers: Teachers, max_action: 
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
+        if schedule:
+            schedule.step()
         if progress and (update % progress_every == 0 or update == config.updates):
             progress(update, {"ups": update / (time.perf_counter() - start),
                               **{name: float(term.detach()) for name, term in terms.items()}})
@@ -276,7 +313,7 @@ class ZeroShotAgent:
 
     @torch.no_grad()
     def embedding(self) -> torch.Tensor:
-        return self.model.context_encoder(self.context, self.mask)
+        return self.model.embed(self.context, self.mask)
 
     @torch.no_grad()
     def act(self, obs: np.ndarray) -> np.ndarray:
@@ -331,6 +368,7 @@ def run_episodes(policy, env_id: str, env_kwargs: list[dict], episodes: int, see
     running, running_discounted, speed, steps = (np.zeros(n) for _ in range(4))
     finished = np.zeros(n, dtype=int)
     trajectories = [[obs[i].copy()] for i in range(n)]
+    has_velocity = False
     while (finished < episodes).any():
         actions = policy.act(obs)
         next_obs, rewards, terminations, truncations, infos = envs.step(actions)
@@ -343,7 +381,14 @@ def run_episodes(policy, env_id: str, env_kwargs: list[dict], episodes: int, see
         running += rewards
         running_discounted += gamma ** steps * rewards
         steps += 1
-        speed += infos.get("x_velocity", 0.0)
+        # An env that just ended reports its last step in final_info (SAME_STEP autoreset).
+        velocity = np.asarray(infos.get("x_velocity", np.zeros(n)), dtype=np.float64)
+        final = infos.get("final_info", {})
+        if "x_velocity" in final:
+            velocity = np.where(final["_x_velocity"], final["x_velocity"], velocity)
+            has_velocity = True
+        has_velocity = has_velocity or "x_velocity" in infos
+        speed += velocity
         for i in range(n):
             if finished[i] == 0:
                 trajectories[i].append(true_next[i].copy())
@@ -358,7 +403,7 @@ def run_episodes(policy, env_id: str, env_kwargs: list[dict], episodes: int, see
     envs.close()
     out = {"returns": returns, "discounted_returns": discounted,
            "trajectories": [np.asarray(t) for t in trajectories]}
-    if "x_velocity" in infos:
+    if has_velocity:
         out["mean_velocity"] = velocities
     return out
 

@@ -1,0 +1,129 @@
+"""End to end through the command line: `bmrl run`, resuming, and bad input at every phase."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+import cli
+
+runner = CliRunner()
+
+
+def invoke(*args):
+    return runner.invoke(cli.app, [str(a) for a in args])
+
+
+def assert_bad_input(result, fragment):
+    assert result.exit_code == 2, result.output
+    assert fragment in result.output, result.output
+    assert "Traceback" not in result.output
+    assert len(result.output.strip().splitlines()) == 1, result.output
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("e2e") / "point"
+    result = invoke("run", "point", "--preset", "smoke", "--out", out)
+    assert result.exit_code == 0, result.output
+    return out
+
+
+def test_run_point_smoke_writes_every_output(smoke_run):
+    records = json.loads((smoke_run / "eval" / "results.json").read_text())
+    methods = {r["method"] for r in records}
+    assert methods == {"tiMe", "teacher", "batch_sac", "random"}
+    for record in records:
+        assert set(record) >= {"method", "task", "split", "episodes", "return_mean", "return_std", "returns"}
+        assert len(record["returns"]) == record["episodes"]
+        assert np.isclose(record["return_mean"], np.mean(record["returns"]))
+    assert {r["task"] for r in records if r["method"] == "tiMe"} == pytest.approx([0, np.pi / 2, np.pi])
+    assert all("value_estimate" in r for r in records if r["method"] == "batch_sac")
+    for name in ("returns", "trajectories", "batch_sac_value", "sac_curves"):
+        png = smoke_run / "plots" / f"{name}.png"
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    done = json.loads((smoke_run / "phases.json").read_text())
+    assert list(done) == ["collect", "extract", "distill", "evaluate"]
+    assert not list(smoke_run.rglob("*.tmp"))
+
+
+def test_interrupted_and_resumed_run_equals_an_uninterrupted_one(smoke_run, tmp_path):
+    out = tmp_path / "resumed"
+    assert invoke("collect", "point", "--preset", "smoke", "--out", out).exit_code == 0
+    assert invoke("extract", out).exit_code == 0
+    # the distill phase died half-way: a partial file and no done mark
+    (out / "model").mkdir()
+    (out / "model" / "time.safetensors").write_bytes(b"half a file")
+    result = invoke("run", "point", "--preset", "smoke", "--out", out)
+    assert result.exit_code == 0, result.output
+    assert "collect: already done" in result.output and "extract: already done" in result.output
+    for name in ("buffers/task_01.npz", "teachers/teachers.safetensors", "baselines/batch_sac.safetensors",
+                 "model/time.safetensors", "eval/results.json"):
+        assert (out / name).read_bytes() == (smoke_run / name).read_bytes(), name
+
+
+def test_evaluate_accepts_any_task_in_the_interval_and_keeps_other_records(smoke_run, tmp_path):
+    run = tmp_path / "copy"
+    shutil.copytree(smoke_run, run)
+    result = invoke("evaluate", run, "--task", "0.5", "--task", "2.0", "--episodes", "1")
+    assert result.exit_code == 0, result.output
+    records = json.loads((run / "eval" / "results.json").read_text())
+    tiMe_tasks = sorted(r["task"] for r in records if r["method"] == "tiMe")
+    assert tiMe_tasks == pytest.approx(sorted([0, 0.5, np.pi / 2, 2.0, np.pi]))
+    assert all(r["split"] == "test" for r in records if r["task"] in (0.5, 2.0))
+    assert_bad_input(invoke("evaluate", run, "--task", "4.0"), "outside point's interval")
+
+
+def test_bad_input_per_phase(smoke_run, tmp_path):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert_bad_input(invoke("extract", empty), "not a bmrl run")
+    assert_bad_input(invoke("evaluate", tmp_path / "missing"), "is not a folder")
+
+    fresh = tmp_path / "fresh"
+    shutil.copytree(smoke_run, fresh)
+    (fresh / "phases.json").write_text(json.dumps({"collect": {"wall_s": 1}}))
+    assert_bad_input(invoke("distill", fresh), "run `bmrl extract")
+    assert_bad_input(invoke("evaluate", fresh), "run `bmrl distill")
+
+    def with_buffer(name, **arrays):
+        run = tmp_path / name
+        shutil.copytree(smoke_run, run)
+        (run / "phases.json").write_text(json.dumps({"collect": {"wall_s": 1}}))
+        batch = dict(np.load(run / "buffers" / "task_00.npz"))
+        batch.update(arrays)
+        with open(run / "buffers" / "task_00.npz", "wb") as f:
+            np.savez(f, **batch)
+        return run
+
+    nan_rewards = np.zeros(600, dtype=np.float32)
+    nan_rewards[10] = np.nan
+    assert_bad_input(invoke("extract", with_buffer("nan", rewards=nan_rewards)), "NaN or inf")
+    wide = with_buffer("wide", obs=np.zeros((600, 3), dtype=np.float32))
+    before = {p: p.read_bytes() for p in wide.rglob("*") if p.is_file() and p.name != "task_00.npz"}
+    assert_bad_input(invoke("extract", wide), "needs 2 columns")
+    after = {p: p.read_bytes() for p in wide.rglob("*") if p.is_file() and p.name != "task_00.npz"}
+    assert after == before  # a failing command lost or changed nothing
+
+    damaged = tmp_path / "damaged"
+    shutil.copytree(smoke_run, damaged)
+    weights = damaged / "model" / "time.safetensors"
+    weights.write_bytes(weights.read_bytes()[:100])
+    assert_bad_input(invoke("evaluate", damaged), "not a readable tiMe weights file")
+    truncated = damaged / "buffers" / "task_02.npz"
+    truncated.write_bytes(truncated.read_bytes()[:300])
+    (damaged / "phases.json").write_text(json.dumps({"collect": {"wall_s": 1}}))
+    assert_bad_input(invoke("extract", damaged), "task_02.npz: not a readable batch")
+
+
+def test_run_halfcheetah_smoke_with_bcq_teachers(tmp_path):
+    out = tmp_path / "hc"
+    result = invoke("run", "halfcheetah", "--mdps", "4", "--preset", "smoke", "--out", out)
+    assert result.exit_code == 0, result.output
+    records = json.loads((out / "eval" / "results.json").read_text())
+    test_tasks = {r["task"] for r in records if r["split"] == "test"}
+    assert sorted(test_tasks) == pytest.approx([0.475, 1.075, 1.475])
+    assert all("mean_velocity" in r for r in records)
+    assert (out / "teachers" / "teachers.safetensors").exists()
