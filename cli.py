@@ -19,7 +19,6 @@ from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
-import report
 import torch
 import typer
 from rich import box
@@ -36,6 +35,7 @@ from rich.table import Table
 
 import bcq
 import envs
+import report
 import sac
 import tiMe
 
@@ -74,6 +74,10 @@ PAPER_TIME = {
                         q_layers=8, q_width=512, generator_layers=7, generator_width=750,
                         perturbation_layers=7, perturbation_width=400, batch_per_task=2),
 }
+# Departures from the paper's toy distillation (lr 3e-4, constant), measured in BENCHMARKS.md: a
+# higher, cosine-annealed learning rate fits Q_S to the precision random shooting needs, and a
+# tenth of the samples with an empty context teach Q_S the zero embedding that opens each episode.
+TOY_DISTILL = dict(lr=1e-3, cosine_decay=True, batch_per_task=128, empty_context_fraction=0.1)
 PRESETS: dict[str, dict[str, dict]] = {
     "smoke": {
         "point": dict(
@@ -94,10 +98,10 @@ PRESETS: dict[str, dict[str, dict]] = {
     },
     "default": {
         "point": dict(
-            collect=dict(total_steps=3_000, learning_starts=300, hidden=64, batch_size=128, eval_every=500),
-            teacher=dict(hidden=64, batch_size=128), teacher_updates=3_000,
-            batch_sac=dict(hidden=64, batch_size=128), batch_sac_updates=3_000,
-            distill=dict(updates=3_000, batch_per_task=64), episodes=3),
+            collect=dict(total_steps=5_000, learning_starts=1_000, hidden=64, batch_size=128, eval_every=500),
+            teacher=dict(hidden=64, batch_size=128), teacher_updates=10_000,
+            batch_sac=dict(hidden=64, batch_size=128), batch_sac_updates=10_000,
+            distill=dict(TOY_DISTILL, updates=20_000), episodes=5),
         "hopper": dict(
             collect=dict(total_steps=40_000, learning_starts=5_000, hidden=128, update_ratio=0.5,
                          eval_every=5_000),
@@ -116,7 +120,7 @@ PRESETS: dict[str, dict[str, dict]] = {
         "point": dict(
             collect=dict(total_steps=10_000, learning_starts=1_000, eval_every=1_000),
             teacher=dict(), teacher_updates=10_000, batch_sac=dict(), batch_sac_updates=10_000,
-            distill=dict(updates=20_000), episodes=5),
+            distill=dict(TOY_DISTILL, updates=40_000), episodes=5),
         "hopper": dict(
             collect=dict(total_steps=1_000_000, learning_starts=1_000, eval_every=10_000),
             teacher=dict(updates=100_000), batch_sac=dict(), batch_sac_updates=100_000,

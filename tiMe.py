@@ -69,6 +69,8 @@ class TiMeConfig:
     perturbation_layers: int = _doc(3, "hidden layers of the super perturbation xi_S (BCQ teachers)")
     perturbation_width: int = _doc(256, "width of xi_S's hidden layers")
     rescale_losses: bool = _doc(True, "scale every loss term to the super-Q loss's magnitude")
+    empty_context_fraction: float = _doc(0.0, "share of samples trained with an empty context (the zero "
+                                              "embedding that starts every test episode)")
     shooting_candidates: int = _doc(100, "random actions per step when acting by random shooting")
     act_candidates: int = _doc(10, "G_S proposals per step when acting BCQ's way")
     phi: float = _doc(0.05, "largest perturbation of xi_S, as a fraction of the action range")
@@ -239,7 +241,11 @@ def loss_terms(model: TiMe, teachers: Teachers, batch: dict[str, torch.Tensor]) 
     k, b = batch["obs"].shape[:2]
     flat = lambda x: x.reshape(k * b, -1)  # noqa: E731
     obs, actions = flat(batch["obs"]), flat(batch["actions"])
-    embedding = model.embed(batch["context"].reshape(k * b, *batch["context"].shape[2:]))
+    context = batch["context"].reshape(k * b, *batch["context"].shape[2:])
+    # Test episodes start from the zero embedding of an empty context; optionally train on it
+    # too, so that Q_S learns what it means (the value averaged over the train MDPs).
+    keep = (torch.rand(k * b, 1, device=obs.device) >= model.config.empty_context_fraction).float()
+    embedding = model.embed(context, keep.expand(-1, context.shape[1]))
     next_obs_hat, reward_hat = model.predict_normalized(obs, actions, embedding)
     mean, std, d = model.transition_mean, model.transition_std, model.obs_dim
     with torch.no_grad():
