@@ -200,10 +200,12 @@ class BCQ(nn.Module):
 
         with torch.no_grad():
             proposals = self.generator.decode(obs, batch["noise_actor"])
+        self.critic.requires_grad_(False)  # xi's step needs dQ1/da only, not critic weight grads
         perturbation_loss_per_task = -self.critic.q1(obs, self.perturb(obs, proposals)).mean(dim=(1, 2))
         self.perturbation_opt.zero_grad(set_to_none=True)
         perturbation_loss_per_task.sum().backward()
         self.perturbation_opt.step()
+        self.critic.requires_grad_(True)
 
         with torch.no_grad():
             for target, online in ((self.critic_target, self.critic),
@@ -270,6 +272,11 @@ def load_batch(path: str | Path) -> dict[str, np.ndarray]:
             batch = {key: np.asarray(data[key], dtype=np.float32) for key in BUFFER_KEYS}
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
         raise ValueError(f"{path}: not a readable batch ({e})") from None
+    wrong = [key for key, value in batch.items()
+             if value.ndim != (2 if key in ("obs", "actions", "next_obs") else 1)]
+    if wrong:
+        raise ValueError(f"{path}: {wrong} have the wrong number of dimensions (obs, actions, next_obs: "
+                         "[n, dim]; rewards and flags: [n])")
     n = len(batch["rewards"])
     if n == 0 or any(len(v) != n for v in batch.values()):
         raise ValueError(f"{path}: arrays are empty or of different lengths")

@@ -184,15 +184,18 @@ def read_run(run: Path) -> dict:
 
 
 def phases_done(run: Path) -> dict:
+    """Phases whose outputs are complete; an unreadable phases.json means none is."""
     try:
-        return json.loads((run / "phases.json").read_text())
+        done = json.loads((run / "phases.json").read_text())
     except (OSError, json.JSONDecodeError):
         return {}
+    return done if isinstance(done, dict) else {}
 
 
-def mark_done(run: Path, phase: str, wall_s: float) -> None:
+def mark_done(run: Path, config: dict, phase: str, wall_s: float, **extra) -> None:
     done = phases_done(run)
-    done[phase] = {"wall_s": round(wall_s, 2), "finished": datetime.now().isoformat(timespec="seconds")}
+    done[phase] = {"wall_s": round(wall_s, 2), "device": config["device"],
+                   "finished": datetime.now().isoformat(timespec="seconds"), **extra}
     write_json(run / "phases.json", done)
 
 
@@ -217,6 +220,8 @@ def prepare_run(family: str, mdps: int | None, preset: str, seed: int, device: s
     n = fam.default_mdps if mdps is None else mdps
     if n < 1:
         raise BadInput(f"--mdps must be at least 1, got {n}")
+    if not 0 <= seed < 2**31:  # phases add offsets to the seed; numpy takes 0 .. 2**32 - 1
+        raise BadInput(f"--seed must be in [0, 2**31), got {seed}")
     device = resolve_device(device)
     if out is None:
         stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
@@ -235,7 +240,7 @@ def prepare_run(family: str, mdps: int | None, preset: str, seed: int, device: s
         if any(existing.get(key) != config[key] for key in keys):
             held = ", ".join(f"{key}={existing.get(key)}" for key in keys)
             raise BadInput(f"--out {out} holds another run ({held}); choose another folder")
-        return out, existing
+        return out, {**existing, "device": device}  # a resumed run uses this machine's device
     try:
         out.mkdir(parents=True, exist_ok=True)
         write_json(out / "config.json", config)
@@ -283,11 +288,12 @@ def collect_phase(run: Path, config: dict, progress: Progress) -> None:
             "steps": int(len(batch["rewards"])), "seed": config["seed"], "source": "sac online"})
         rows = "".join(f"{int(row[0])},{row[1 + k]:.6g}\n" for row in curve)
         write_text(run / "curves" / f"task_{k:02d}.csv", "env_steps,eval_return\n" + rows)
-    mark_done(run, "collect", time.perf_counter() - start)
+    mark_done(run, config, "collect", time.perf_counter() - start)
 
 
 def env_spaces(config: dict) -> tuple[int, int, float]:
     env = gym.make(config["env_id"])
+    env.close()
     return env.observation_space.shape[0], env.action_space.shape[0], float(env.action_space.high[0])
 
 
@@ -303,6 +309,8 @@ def load_buffers(run: Path, config: dict) -> list[dict[str, np.ndarray]]:
             batch = sac.load_batch(path)
         except ValueError as e:
             raise BadInput(str(e)) from None
+        if len(batch["rewards"]) < 2:
+            raise BadInput(f"{path}: a batch needs at least 2 transitions (one to learn from, one as context)")
         for key, dim in (("obs", obs_dim), ("next_obs", obs_dim), ("actions", act_dim)):
             if batch[key].ndim != 2 or batch[key].shape[1] != dim:
                 raise BadInput(f"{path}: {key} has shape {batch[key].shape}, but {config['env_id']} "
@@ -316,11 +324,24 @@ def require(run: Path, phase: str, command: str) -> None:
         raise BadInput(f"{run} has no {phase} phase yet: run `bmrl {command} {run}` first")
 
 
-def load_weights(loader, path: Path, device: str):
+def checked(read, *args):
+    """Read a run's file with ``read``; a damaged file becomes BadInput (its first line)."""
     try:
-        return loader(path, device)
+        return read(*args)
     except (OSError, ValueError) as e:
         raise BadInput(str(e).splitlines()[0]) from None
+
+
+def results_table(run: Path) -> Table:
+    rows = checked(report.score_rows, run)
+    table = Table(title=f"zero-shot returns: {run.name}", box=box.SIMPLE_HEAD)
+    for column in ("method", "task", "split", "return", "normalized"):
+        table.add_column(column, justify="right" if column in ("task", "return", "normalized") else "left")
+    for row in rows:
+        norm = "" if row["normalized"] is None else f"{row['normalized']:.2f}"
+        table.add_row(row["method"], f"{row['task']:.4g}", row["split"],
+                      f"{row['return_mean']:.1f} ± {row['return_std']:.1f}", norm)
+    return table
 
 
 def bar_updater(progress: Progress, bar, unit: str = "updates/s"):
@@ -388,7 +409,7 @@ def extract_phase(run: Path, config: dict, progress: Progress) -> None:
                          value_check, chunks=10)
     sac.save_agent(baseline, run / "baselines" / "batch_sac.safetensors")
     write_text(run / "curves" / "batch_sac_value.csv", "\n".join(rows) + "\n")
-    mark_done(run, "extract", time.perf_counter() - start)
+    mark_done(run, config, "extract", time.perf_counter() - start)
 
 
 def distill_phase(run: Path, config: dict, progress: Progress) -> None:
@@ -400,14 +421,16 @@ def distill_phase(run: Path, config: dict, progress: Progress) -> None:
     start = time.perf_counter()
     batches = load_buffers(run, config)
     _, _, max_action = env_spaces(config)
-    teachers = load_weights(tiMe.load_teachers, run / "teachers" / "teachers.safetensors", config["device"])
+    teachers = checked(tiMe.load_teachers, run / "teachers" / "teachers.safetensors", config["device"])
+    if teachers.k != len(batches):
+        raise BadInput(f"{run}: {teachers.k} teachers for {len(batches)} buffers; re-run `bmrl extract`")
     cfg = tiMe.TiMeConfig(**config["phases"]["distill"])
     bar = progress.add_task("distill: tiMe", total=cfg.updates, status="")
     model = tiMe.train(batches, teachers, max_action, cfg, config["seed"] + 3, config["device"],
                        bar_updater(progress, bar))
     (run / "model").mkdir(exist_ok=True)
     tiMe.save_model(model, run / "model" / "time.safetensors")
-    mark_done(run, "distill", time.perf_counter() - start)
+    mark_done(run, config, "distill", time.perf_counter() - start)
 
 
 def evaluation_tasks(config: dict, tasks: list[float] | None) -> list[float]:
@@ -416,8 +439,13 @@ def evaluation_tasks(config: dict, tasks: list[float] | None) -> list[float]:
         outside = [t for t in tasks if not fam.contains(t)]
         if outside:
             raise BadInput(f"task {outside[0]:g} is outside {fam.name}'s interval [{fam.low:g}, {fam.high:g}]")
-        return list(tasks)
-    return sorted(set(config["train_tasks"]) | set(config["test_tasks"]))
+    else:
+        tasks = config["train_tasks"] + config["test_tasks"]
+    unique: list[float] = []
+    for task in sorted(tasks):
+        if not unique or not np.isclose(task, unique[-1]):
+            unique.append(float(task))
+    return unique
 
 
 def evaluate_phase(run: Path, config: dict, progress: Progress, tasks: list[float] | None = None,
@@ -425,26 +453,26 @@ def evaluate_phase(run: Path, config: dict, progress: Progress, tasks: list[floa
     """Zero-shot evaluation of tiMe and the baselines; merges its records into eval/results.json."""
     require(run, "distill", "distill")
     start = time.perf_counter()
+    default_tasks = not tasks
     tasks = evaluation_tasks(config, tasks)
     episodes = episodes or config["phases"]["evaluate"]["episodes"]
     device, seed, train_tasks = config["device"], config["seed"] + 40_000, config["train_tasks"]
     obs_dim, act_dim, max_action = env_spaces(config)
-    model = load_weights(tiMe.load_model, run / "model" / "time.safetensors", device)
-    baseline = load_weights(sac.load_agent, run / "baselines" / "batch_sac.safetensors", device)
-    teachers = load_weights(tiMe.load_teachers, run / "teachers" / "teachers.safetensors", device).agent
+    model = checked(tiMe.load_model, run / "model" / "time.safetensors", device)
+    baseline = checked(sac.load_agent, run / "baselines" / "batch_sac.safetensors", device)
+    teachers = checked(tiMe.load_teachers, run / "teachers" / "teachers.safetensors", device)
+    for name, k, dims in (("model", None, (model.obs_dim, model.act_dim)),
+                          ("Batch SAC baseline", None, (baseline.obs_dim, baseline.act_dim)),
+                          ("teachers", teachers.k, (teachers.agent.obs_dim, teachers.agent.act_dim))):
+        if dims != (obs_dim, act_dim) or k not in (None, config["mdps"]):
+            raise BadInput(f"{run}: the {name} weights do not fit this run's {config['mdps']} MDPs of "
+                           f"{config['env_id']}; re-run `bmrl extract` / `bmrl distill` on it")
     rng = np.random.default_rng(seed)
     seen = [t for t in tasks if any(np.isclose(t, train_tasks))]
     teacher_rows = [int(np.argmin(np.abs(np.asarray(train_tasks) - t))) for t in seen]
-
-    def teacher_act(obs):  # teacher k acts in the env of train task k
-        full = np.zeros((teachers.k, obs_dim), dtype=np.float32)
-        full[teacher_rows] = obs
-        actions = teachers.act(full, deterministic=True) if isinstance(teachers, sac.SAC) else teachers.act(full)
-        return actions[teacher_rows]
-
     methods = {
-        "tiMe": (tiMe.ZeroShotAgent(model, len(tasks)), tasks),
-        "teacher": (tiMe.FixedPolicy(teacher_act), seen),
+        "tiMe": (tiMe.ZeroShotAgent(model, len(tasks), seed), tasks),
+        "teacher": (tiMe.FixedPolicy(lambda o: teachers.act(o, teacher_rows)), seen),
         "batch_sac": (tiMe.FixedPolicy(lambda o: baseline.act(o, deterministic=True)), tasks),
         "random": (tiMe.FixedPolicy(lambda o: rng.uniform(-max_action, max_action, (len(o), act_dim))), tasks),
     }
@@ -474,29 +502,19 @@ def evaluate_phase(run: Path, config: dict, progress: Progress, tasks: list[floa
         progress.advance(bar)
     (run / "eval").mkdir(exist_ok=True)
     results_path = run / "eval" / "results.json"
-    old = json.loads(results_path.read_text()) if results_path.exists() else []
+    old = checked(report.load_results, run)
     fresh = {(r["method"], round(r["task"], 9)) for r in records}
     merged = [r for r in old if (r["method"], round(r["task"], 9)) not in fresh] + records
     write_json(results_path, sorted(merged, key=lambda r: (r["method"], r["task"])))
     if trajectories:
+        trajectories = {**checked(report.load_trajectories, run), **trajectories}
         tmp = run / "eval" / "trajectories.npz.tmp"
         with open(tmp, "wb") as f:
             np.savez(f, **trajectories)
         os.replace(tmp, run / "eval" / "trajectories.npz")
-    mark_done(run, "evaluate", time.perf_counter() - start)
+    if default_tasks:  # `evaluate --task ...` adds records but does not stand in for the phase
+        mark_done(run, config, "evaluate", time.perf_counter() - start)
     return merged
-
-
-def results_table(run: Path) -> Table:
-    rows = report.score_rows(run)
-    table = Table(title=f"zero-shot returns: {run.name}", box=box.SIMPLE_HEAD)
-    for column in ("method", "task", "split", "return", "normalized"):
-        table.add_column(column, justify="right" if column in ("task", "return", "normalized") else "left")
-    for row in rows:
-        norm = "" if row["normalized"] is None else f"{row['normalized']:.2f}"
-        table.add_row(row["method"], f"{row['task']:.4g}", row["split"],
-                      f"{row['return_mean']:.1f} ± {row['return_std']:.1f}", norm)
-    return table
 
 
 # --------------------------------------------------------------------------- commands
@@ -536,36 +554,43 @@ def collect(
     console.print(f"buffers in {run / 'buffers'}")
 
 
-def open_run(run: Path) -> dict:
+def open_run(run: Path, device: str = "auto") -> dict:
     if not run.is_dir():
         raise BadInput(f"{run} is not a folder")
     config = read_run(run)
+    missing = [key for key in ("family", "env_id", "parameter", "mdps", "train_tasks", "test_tasks", "seed",
+                               "device", "phases") if key not in config]
+    if missing:
+        raise BadInput(f"{run}/config.json lacks {', '.join(missing)}")
     if config["family"] not in envs.FAMILIES:
         raise BadInput(f"{run}: unknown family {config['family']!r} in config.json")
-    return config
+    return {**config, "device": resolve_device(device)}
+
+
+DEVICE = typer.Option("auto", help="auto, cpu or cuda (a run may move between machines)")
+
+
+def run_phase(run: Path, phase, device: str) -> None:
+    """One phase on an existing run folder, as its own command."""
+    try:
+        config = open_run(run, device)
+        with progress_display() as progress:
+            phase(run, config, progress)
+    except BadInput as e:
+        fail(str(e))
 
 
 @app.command()
-def extract(run: Path = typer.Argument(..., help="a run folder with buffers")) -> None:
+def extract(run: Path = typer.Argument(..., help="a run folder with buffers"), device: str = DEVICE) -> None:
     """Phase 1: teachers per MDP (BCQ, or Batch SAC for the toy) and the Batch SAC baseline."""
-    try:
-        config = open_run(run)
-        with progress_display() as progress:
-            extract_phase(run, config, progress)
-    except BadInput as e:
-        fail(str(e))
+    run_phase(run, extract_phase, device)
     console.print(f"teachers in {run / 'teachers'}")
 
 
 @app.command()
-def distill(run: Path = typer.Argument(..., help="a run folder with teachers")) -> None:
+def distill(run: Path = typer.Argument(..., help="a run folder with teachers"), device: str = DEVICE) -> None:
     """Phase 2: distil the teachers into one tiMe model conditioned on an inferred MDP embedding."""
-    try:
-        config = open_run(run)
-        with progress_display() as progress:
-            distill_phase(run, config, progress)
-    except BadInput as e:
-        fail(str(e))
+    run_phase(run, distill_phase, device)
     console.print(f"model in {run / 'model'}")
 
 
@@ -574,29 +599,30 @@ def evaluate(
     run: Path = typer.Argument(..., help="a run folder with a distilled model"),
     task: list[float] = typer.Option(None, "--task", help="task value(s) to test (default: train and test tasks)"),
     episodes: int = typer.Option(None, help="episodes per task (default: the preset's)"),
+    device: str = DEVICE,
 ) -> None:
     """Zero-shot evaluation: tiMe, each MDP's teacher, Batch SAC on merged data, random."""
     try:
-        config = open_run(run)
+        config = open_run(run, device)
         if episodes is not None and episodes < 1:
             raise BadInput(f"--episodes must be at least 1, got {episodes}")
         with progress_display() as progress:
             evaluate_phase(run, config, progress, task, episodes)
+        console.print(results_table(run))
     except BadInput as e:
         fail(str(e))
-    console.print(results_table(run))
 
 
 @app.command("report")
 def report_command(run: Path = typer.Argument(..., help="a run folder with eval/results.json")) -> None:
     """Results table and figures (PNG in RUN/plots) from a run's files."""
     try:
-        open_run(run)
+        open_run(run, "cpu")
         require(run, "evaluate", "evaluate")
-        paths = report.make_plots(run)
+        paths = checked(report.make_plots, run)
+        console.print(results_table(run))
     except BadInput as e:
         fail(str(e))
-    console.print(results_table(run))
     for path in paths:
         console.print(f"wrote {path}")
 
@@ -622,10 +648,10 @@ def run(
             distill_phase(folder, config, progress)
             if "evaluate" not in phases_done(folder):
                 evaluate_phase(folder, config, progress)
-        paths = report.make_plots(folder)
+        paths = checked(report.make_plots, folder)
+        console.print(results_table(folder))
     except BadInput as e:
         fail(str(e))
-    console.print(results_table(folder))
     walls = phases_done(folder)
     console.print("wall time: " + ", ".join(f"{p} {v['wall_s']:.0f} s" for p, v in walls.items()))
     for path in paths:

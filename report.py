@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import zipfile
 from pathlib import Path
 
 import matplotlib
@@ -20,8 +21,29 @@ METHOD_ORDER = ["tiMe", "teacher", "oracle", "batch_sac", "bcq_merged", "random"
 
 
 def load_results(run: Path) -> list[dict]:
+    """The records of eval/results.json ([] before any evaluation); ValueError if it is damaged."""
     path = run / "eval" / "results.json"
-    return json.loads(path.read_text()) if path.exists() else []
+    if not path.exists():
+        return []
+    try:
+        records = json.loads(path.read_text())
+        for r in records:
+            float(r["task"]), float(r["return_mean"]), float(r["return_std"]), str(r["method"])
+    except (OSError, ValueError, TypeError, KeyError) as e:
+        raise ValueError(f"{path}: not a bmrl results file ({e})") from None
+    return records
+
+
+def load_trajectories(run: Path) -> dict[str, np.ndarray]:
+    """eval/trajectories.npz as a dict ({} if absent); ValueError if it is damaged."""
+    path = run / "eval" / "trajectories.npz"
+    if not path.exists():
+        return {}
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return {key: data[key] for key in data.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+        raise ValueError(f"{path}: not a readable trajectories file ({e})") from None
 
 
 def normalized_score(value: float, random: float, reference: float) -> float | None:
@@ -99,11 +121,9 @@ def plot_sac_curves(run: Path, out: Path) -> Path | None:
 
 def plot_trajectories(run: Path, out: Path) -> Path | None:
     """Figure 2 (middle, right): where Batch SAC and tiMe go in each toy MDP."""
-    path = run / "eval" / "trajectories.npz"
-    if not path.exists():
+    trajectories = load_trajectories(run)
+    if not trajectories:
         return None
-    with np.load(path, allow_pickle=False) as data:
-        trajectories = {key: data[key] for key in data.files}
     methods = [m for m in ("batch_sac", "tiMe", "teacher") if any(k.startswith(m + "/") for k in trajectories)]
     fig, axes = plt.subplots(1, len(methods), figsize=(4.2 * len(methods), 4), squeeze=False)
     for ax, method in zip(axes[0], methods):

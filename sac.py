@@ -166,11 +166,13 @@ class SAC(nn.Module):
         self.critic_opt.step()
 
         actions, log_prob = self.actor.sample(batch["obs"], batch["noise_pi"])
+        self.critic.requires_grad_(False)  # the actor step needs dQ/da only, not critic weight grads
         q_pi = self.critic(batch["obs"], actions).min(0).values
         actor_loss_per_task = (alpha * log_prob - q_pi).mean(dim=(1, 2))
         self.actor_opt.zero_grad(set_to_none=True)
         actor_loss_per_task.sum().backward()
         self.actor_opt.step()
+        self.critic.requires_grad_(True)
 
         alpha_loss_per_task = -(self.log_alpha * (log_prob.detach() + self.target_entropy)).mean(dim=(1, 2))
         self.alpha_opt.zero_grad(set_to_none=True)
@@ -197,7 +199,8 @@ class SAC(nn.Module):
 
     @torch.no_grad()
     def value(self, obs: np.ndarray) -> np.ndarray:
-        """The critics' estimate min(Q1, Q2)(s, pi(s)) of the deterministic policy, laid out as ``act``."""
+        """The critics' estimate min(Q1, Q2)(s, pi(s)) of the deterministic policy, laid out as ``act``.
+        It is a soft value: it includes the entropy bonus alpha * H of future steps."""
         device = self.log_alpha.device
         obs_t = torch.as_tensor(obs, dtype=torch.float32, device=device).view(self.k, -1, self.obs_dim)
         q = self.critic(obs_t, self.actor.deterministic(obs_t)).min(0).values
@@ -277,6 +280,11 @@ def load_batch(path: str | Path) -> dict[str, np.ndarray]:
             batch = {key: np.asarray(data[key], dtype=np.float32) for key in BUFFER_KEYS}
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
         raise ValueError(f"{path}: not a readable batch ({e})") from None
+    wrong = [key for key, value in batch.items()
+             if value.ndim != (2 if key in ("obs", "actions", "next_obs") else 1)]
+    if wrong:
+        raise ValueError(f"{path}: {wrong} have the wrong number of dimensions (obs, actions, next_obs: "
+                         "[n, dim]; rewards and flags: [n])")
     n = len(batch["rewards"])
     if n == 0 or any(len(v) != n for v in batch.values()):
         raise ValueError(f"{path}: arrays are empty or of different lengths")
@@ -452,8 +460,10 @@ def main(argv: list[str] | None = None) -> None:
                                             report)
         for k in range(agent.k):
             save_batch(out / f"task_{k:02d}.npz", buffer.to_numpy(k))
-        np.savetxt(out / "curve.csv", curve, delimiter=",", comments="",
+        tmp = out / "curve.csv.tmp"
+        np.savetxt(tmp, curve, delimiter=",", comments="",
                    header="env_steps," + ",".join(f"task_{k:02d}" for k in range(agent.k)))
+        os.replace(tmp, out / "curve.csv")
     save_agent(agent, out / "sac.safetensors")
     print(f"wrote {out}")
 

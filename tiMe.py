@@ -28,7 +28,7 @@ import json
 import os
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 import gymnasium as gym
@@ -191,6 +191,13 @@ class Teachers:
     def perturbation(self, obs, actions):
         return self.agent.perturbation(obs, actions)
 
+    def act(self, obs: np.ndarray, rows: list[int]) -> np.ndarray:
+        """Teacher ``rows[i]`` acts on ``obs[i]`` (each teacher in its own MDP's env)."""
+        full = np.zeros((self.k, self.agent.obs_dim), dtype=np.float32)
+        full[rows] = obs
+        actions = self.agent.act(full, deterministic=True) if not self.is_bcq else self.agent.act(full)
+        return actions[rows]
+
 
 def load_teachers(path: str | Path, device: str = "cpu") -> Teachers:
     """Teachers from a bcq.py or sac.py weights file (safetensors), whichever it is."""
@@ -276,6 +283,8 @@ def train(batches: list[dict[str, np.ndarray]], teachers: Teachers, max_action: 
     sampler = ContextSampler(batches, device)
     obs_dim, act_dim = batches[0]["obs"].shape[1], batches[0]["actions"].shape[1]
     latent_dim = teachers.agent.generator.latent_dim if teachers.is_bcq else 0
+    if teachers.is_bcq:  # xi_S must be able to reach every correction xi_j makes
+        config = replace(config, phi=teachers.agent.config.phi)
     model = TiMe(obs_dim, act_dim, max_action, config, teachers.is_bcq, latent_dim).to(device)
     with torch.no_grad():
         stats = sampler.sample(max(1, 20_000 // sampler.k), 1)
@@ -309,13 +318,13 @@ class ZeroShotAgent:
     """tiMe at meta-test on N envs at once: weights frozen, one context per env, emptied at the
     start of every episode (so the first action of an episode uses the zero embedding)."""
 
-    def __init__(self, model: TiMe, n_envs: int):
+    def __init__(self, model: TiMe, n_envs: int, seed: int = 0):
         self.model, self.n = model, n_envs
         self.device = next(model.parameters()).device
         c = model.config.context_size
         self.context = torch.zeros(n_envs, c, model.transition_dim, device=self.device)
         self.mask = torch.zeros(n_envs, c, device=self.device)
-        self.generator = torch.Generator(device=self.device).manual_seed(0)
+        self.generator = torch.Generator(device=self.device).manual_seed(seed)  # candidate actions
 
     @torch.no_grad()
     def embedding(self) -> torch.Tensor:

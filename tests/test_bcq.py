@@ -6,6 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from helpers import random_batches, random_walks
 
 import bcq
 import envs
@@ -22,14 +23,6 @@ def task_slice(batched: bcq.BCQ, k: int) -> dict[str, torch.Tensor]:
         else:
             out[name] = value[k:k + 1]
     return out
-
-
-def random_batches(k, n, obs_dim, act_dim, seed=0):
-    rng = np.random.default_rng(seed)
-    return [{"obs": rng.normal(size=(n, obs_dim)), "actions": rng.uniform(-1, 1, (n, act_dim)),
-             "rewards": rng.normal(size=n), "next_obs": rng.normal(size=(n, obs_dim)),
-             "terminations": (rng.uniform(size=n) < 0.1).astype(float), "truncations": np.zeros(n)}
-            for _ in range(k)]
 
 
 def test_agent_k_of_the_batched_model_updates_like_a_lone_agent():
@@ -60,23 +53,8 @@ def test_actions_stay_within_a_perturbation_of_the_generator_and_the_bounds():
     assert actions.shape == (6, 2) and np.abs(actions).max() <= 0.5 + 1e-6
 
 
-def random_walk_batch(goal_angle, episodes, seed):
-    env = envs.FAMILIES["point"].make(goal_angle)
-    rng = np.random.default_rng(seed)
-    rows = {key: [] for key in bcq.BUFFER_KEYS}
-    for episode in range(episodes):
-        obs, _ = env.reset(seed=episode)
-        for _ in range(30):
-            action = rng.uniform(-1, 1, 2)
-            next_obs, reward, term, trunc, _ = env.step(action)
-            for key, value in zip(bcq.BUFFER_KEYS, (obs, action, reward, next_obs, term, trunc)):
-                rows[key].append(value)
-            obs = next_obs
-    return {key: np.asarray(value, dtype=np.float32) for key, value in rows.items()}
-
-
 def test_bcq_beats_the_random_behaviour_policy_of_its_data():
-    batch = random_walk_batch(np.pi / 2, episodes=100, seed=0)
+    batch = random_walks(np.pi / 2, episodes=100, seed=0)
     behaviour_return = batch["rewards"].reshape(100, 30).sum(1).mean()
     config = replace(bcq.BCQConfig(), updates=1500, hidden1=64, hidden2=64, vae_hidden=64, batch_size=128)
     agent = bcq.train([batch], 1.0, config, seed=0)
@@ -100,7 +78,7 @@ def test_weights_roundtrip_and_damaged_file(tmp_path):
 
 def test_bcq_runs_copied_alone(tmp_path):
     (tmp_path / "bcq.py").write_text((ROOT / "bcq.py").read_text())
-    batch = random_walk_batch(0.0, episodes=5, seed=0)
+    batch = random_walks(0.0, episodes=5, seed=0)
     with open(tmp_path / "b.npz", "wb") as f:
         np.savez(f, **batch)
     run = lambda *args: subprocess.run([sys.executable, "bcq.py", *args], cwd=tmp_path,  # noqa: E731

@@ -74,6 +74,7 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, point_run):
     assert_bad_input(invoke("collect", "walker"), "unknown family")
     assert_bad_input(invoke("collect", "point", "--mdps", "0"), "--mdps must be at least 1")
     assert_bad_input(invoke("collect", "point", "--preset", "huge"), "unknown preset")
+    assert_bad_input(invoke("collect", "point", "--seed", "-1"), "--seed must be in")
     # a folder that holds something else is left alone
     other = tmp_path / "other"
     other.mkdir()

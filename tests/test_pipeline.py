@@ -101,6 +101,11 @@ def test_bad_input_per_phase(smoke_run, tmp_path):
     nan_rewards = np.zeros(600, dtype=np.float32)
     nan_rewards[10] = np.nan
     assert_bad_input(invoke("extract", with_buffer("nan", rewards=nan_rewards)), "NaN or inf")
+    assert_bad_input(invoke("extract", with_buffer("flat", rewards=np.zeros((600, 2), dtype=np.float32))),
+                     "wrong number of dimensions")
+    assert_bad_input(invoke("extract", with_buffer("one", **{key: value[:1] for key, value in
+                                                            np.load(smoke_run / "buffers" / "task_00.npz").items()})),
+                     "at least 2 transitions")
     wide = with_buffer("wide", obs=np.zeros((600, 3), dtype=np.float32))
     before = {p: p.read_bytes() for p in wide.rglob("*") if p.is_file() and p.name != "task_00.npz"}
     assert_bad_input(invoke("extract", wide), "needs 2 columns")
@@ -112,6 +117,8 @@ def test_bad_input_per_phase(smoke_run, tmp_path):
     weights = damaged / "model" / "time.safetensors"
     weights.write_bytes(weights.read_bytes()[:100])
     assert_bad_input(invoke("evaluate", damaged), "not a readable tiMe weights file")
+    (damaged / "eval" / "results.json").write_text("[{\"method\": 1}]")
+    assert_bad_input(invoke("report", damaged), "not a bmrl results file")
     truncated = damaged / "buffers" / "task_02.npz"
     truncated.write_bytes(truncated.read_bytes()[:300])
     (damaged / "phases.json").write_text(json.dumps({"collect": {"wall_s": 1}}))

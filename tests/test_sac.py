@@ -6,6 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from helpers import random_batches
 
 import envs
 import sac
@@ -28,12 +29,7 @@ def task_slice(batched: sac.SAC, k: int) -> dict[str, torch.Tensor]:
 
 
 def random_buffer(k, n, obs_dim, act_dim, seed=0):
-    rng = np.random.default_rng(seed)
-    batches = [{"obs": rng.normal(size=(n, obs_dim)), "actions": rng.uniform(-1, 1, (n, act_dim)),
-                "rewards": rng.normal(size=n), "next_obs": rng.normal(size=(n, obs_dim)),
-                "terminations": (rng.uniform(size=n) < 0.1).astype(float), "truncations": np.zeros(n)}
-               for _ in range(k)]
-    return sac.ReplayBuffer.from_batches(batches)
+    return sac.ReplayBuffer.from_batches(random_batches(k, n, obs_dim, act_dim, seed))
 
 
 def test_agent_k_of_the_batched_model_updates_like_a_lone_agent():

@@ -3,8 +3,8 @@ from dataclasses import replace
 import numpy as np
 import torch
 import torch.nn as nn
+from helpers import random_walks
 
-import envs
 import sac
 import tiMe
 
@@ -36,21 +36,6 @@ def test_embedding_is_zero_at_the_start_of_each_episode():
     embedding = agent.embedding()
     assert torch.all(embedding[1] == 0) and torch.all(embedding[[0, 2]].abs().sum(1) > 0)
     assert agent.act(obs).shape == (3, 2)
-
-
-def random_walks(goal_angle, episodes, seed):
-    env = envs.FAMILIES["point"].make(goal_angle)
-    rng = np.random.default_rng(seed)
-    rows = {key: [] for key in sac.BUFFER_KEYS}
-    for episode in range(episodes):
-        obs, _ = env.reset(seed=seed * 1000 + episode)
-        for _ in range(30):
-            action = rng.uniform(-1, 1, 2)
-            next_obs, reward, term, trunc, _ = env.step(action)
-            for key, value in zip(sac.BUFFER_KEYS, (obs, action, reward, next_obs, term, trunc)):
-                rows[key].append(value)
-            obs = next_obs
-    return {key: np.asarray(value, dtype=np.float32) for key, value in rows.items()}
 
 
 def test_super_q_uses_the_context_to_match_each_teacher():
