@@ -101,7 +101,7 @@ PRESETS: dict[str, dict[str, dict]] = {
             collect=dict(total_steps=5_000, learning_starts=1_000, hidden=64, batch_size=128, eval_every=500),
             teacher=dict(hidden=64, batch_size=128), teacher_updates=10_000,
             batch_sac=dict(hidden=64, batch_size=128), batch_sac_updates=10_000,
-            distill=dict(TOY_DISTILL, updates=20_000), episodes=5),
+            distill=dict(TOY_DISTILL, updates=40_000), episodes=5),
         "hopper": dict(
             collect=dict(total_steps=40_000, learning_starts=5_000, hidden=128, update_ratio=0.5,
                          eval_every=5_000),
