@@ -210,6 +210,11 @@ def resolve_device(device: str) -> str:
     return device
 
 
+def announce(run: Path, config: dict) -> None:
+    console.print(f"run folder: [bold]{escape(str(run))}[/]  ({config['mdps']} MDPs, preset {config['preset']}, "
+                  f"device {config['device']})")
+
+
 def prepare_run(family: str, mdps: int | None, preset: str, seed: int, device: str,
                 out: Path | None) -> tuple[Path, dict]:
     """Validate the request and create (or reopen, for a resume) the run folder and its config."""
@@ -241,12 +246,15 @@ def prepare_run(family: str, mdps: int | None, preset: str, seed: int, device: s
         if any(existing.get(key) != config[key] for key in keys):
             held = ", ".join(f"{key}={existing.get(key)}" for key in keys)
             raise BadInput(f"--out {out} holds another run ({held}); choose another folder")
-        return out, {**existing, "device": device}  # a resumed run uses this machine's device
+        existing = {**existing, "device": device}  # a resumed run uses this machine's device
+        announce(out, existing)
+        return out, existing
     try:
         out.mkdir(parents=True, exist_ok=True)
         write_json(out / "config.json", config)
     except OSError as e:
         raise BadInput(f"cannot write the run folder {out}: {e.strerror or e}") from None
+    announce(out, config)
     return out, config
 
 
@@ -546,8 +554,6 @@ def collect(
     """Phase 0: train SAC online on each train MDP and keep its replay buffer as the data."""
     try:
         run, config = prepare_run(family, mdps, preset, seed, device, out)
-        console.print(f"run folder: [bold]{run}[/]  ({config['mdps']} MDPs, preset {preset}, "
-                      f"device {config['device']})")
         with progress_display() as progress:
             collect_phase(run, config, progress)
     except BadInput as e:
@@ -641,8 +647,6 @@ def run(
     """The whole pipeline: collect -> extract -> distill -> evaluate -> report."""
     try:
         folder, config = prepare_run(family, mdps, preset, seed, device, out)
-        console.print(f"run folder: [bold]{folder}[/]  ({config['mdps']} MDPs, preset {preset}, "
-                      f"device {config['device']})")
         with progress_display() as progress:
             collect_phase(folder, config, progress)
             extract_phase(folder, config, progress)

@@ -19,12 +19,25 @@ This file imports nothing from the project: copy it anywhere, ``import envs`` re
 from __future__ import annotations
 
 import argparse
+import warnings
 from dataclasses import dataclass
 
 import gymnasium as gym
+import mujoco
 import numpy as np
 from gymnasium.envs.mujoco.half_cheetah_v5 import HalfCheetahEnv
 from gymnasium.envs.mujoco.hopper_v5 import HopperEnv
+
+
+def _mujoco_warning(message: str) -> None:
+    # gymnasium's half_cheetah.xml uses `settotalmass`, which MuJoCo 4 calls deprecated (it still
+    # applies it) each time the model compiles, on stdout and into MUJOCO_LOG.TXT in the working
+    # folder. Drop that one; every other MuJoCo warning becomes a Python warning.
+    if "settotalmass" not in message:
+        warnings.warn(f"MuJoCo: {message}", RuntimeWarning, stacklevel=2)
+
+
+mujoco.set_mju_user_warning(_mujoco_warning)
 
 
 class PointGoal(gym.Env):
