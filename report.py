@@ -80,21 +80,21 @@ def save(fig, path: Path) -> Path:
 
 
 def plot_returns(run: Path, out: Path) -> Path | None:
-    """Mean return (± std over episodes) of every method on every evaluated task."""
+    """Mean return (± std over episodes) of every method against the task parameter; open markers
+    are tasks unseen in training."""
     rows = score_rows(run)
     if not rows:
         return None
-    tasks = sorted({r["task"] for r in rows})
     methods = [m for m in METHOD_ORDER if any(r["method"] == m for r in rows)]
-    fig, ax = plt.subplots(figsize=(max(6, 1.2 * len(tasks) * len(methods) / 3), 4))
-    width = 0.8 / len(methods)
-    for j, method in enumerate(methods):
-        got = {r["task"]: r for r in rows if r["method"] == method}
-        xs = [i + j * width for i, t in enumerate(tasks) if t in got]
-        ax.bar(xs, [got[t]["return_mean"] for t in tasks if t in got], width,
-               yerr=[got[t]["return_std"] for t in tasks if t in got], label=method)
-    ax.set_xticks([i + 0.4 - width / 2 for i in range(len(tasks))], [f"{t:.3g}" for t in tasks])
-    ax.set_xlabel("task")
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for method in methods:
+        got = sorted((r for r in rows if r["method"] == method), key=lambda r: r["task"])
+        line = ax.errorbar([r["task"] for r in got], [r["return_mean"] for r in got],
+                           yerr=[r["return_std"] for r in got], marker="o", ms=4, capsize=2, label=method)
+        unseen = [r for r in got if r["split"] == "test"]
+        ax.plot([r["task"] for r in unseen], [r["return_mean"] for r in unseen], "o", ms=9, mfc="none",
+                color=line[0].get_color())
+    ax.set_xlabel(json.loads((run / "config.json").read_text())["parameter"])
     ax.set_ylabel("episode return")
     ax.set_title(f"zero-shot returns ({run.name})")
     ax.legend(fontsize=8)
