@@ -344,8 +344,7 @@ def checked(read, *args):
 def results_table(run: Path) -> Table:
     rows = checked(report.score_rows, run)
     table = Table(title=f"zero-shot returns: {run.name}", box=box.SIMPLE_HEAD,
-                  caption="normalized = (R - R_random) / (R_ref - R_random); R_ref: SAC from scratch on the "
-                          "task where the run has it, else the task's own teacher")
+                  caption="normalized = (R - R_random) / (R_teacher - R_random), on train tasks")
     for column in ("method", "task", "split", "return", "normalized"):
         table.add_column(column, justify="right" if column in ("task", "return", "normalized") else "left")
     for row in rows:

@@ -17,7 +17,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-METHOD_ORDER = ["tiMe", "teacher", "oracle", "batch_sac", "bcq_merged", "random"]
+METHOD_ORDER = ["tiMe", "teacher", "batch_sac", "random"]
 
 
 def load_results(run: Path) -> list[dict]:
@@ -54,15 +54,15 @@ def normalized_score(value: float, random: float, reference: float) -> float | N
 
 
 def score_rows(run: Path) -> list[dict]:
-    """One row per (method, task) with its normalized score. The reference is SAC trained from
-    scratch on that task (``oracle``) where the run has it, else the task's own teacher."""
+    """One row per (method, task) with its normalized score against the task's own teacher
+    (none on tasks unseen in training, which have no teacher)."""
     records = load_results(run)
     by_key = {(r["method"], round(r["task"], 9)): r for r in records}
     rows = []
     for record in records:
         key = round(record["task"], 9)
         random = by_key.get(("random", key))
-        reference = by_key.get(("oracle", key)) or by_key.get(("teacher", key))
+        reference = by_key.get(("teacher", key))
         score = None
         if random and reference:
             score = normalized_score(record["return_mean"], random["return_mean"], reference["return_mean"])
