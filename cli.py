@@ -106,13 +106,13 @@ PRESETS: dict[str, dict[str, dict]] = {
         "hopper": dict(
             collect=dict(total_steps=40_000, learning_starts=5_000, hidden=128, update_ratio=0.5,
                          eval_every=5_000),
-            teacher=dict(hidden1=128, hidden2=128, vae_hidden=128, updates=10_000),
+            teacher=dict(hidden1=128, hidden2=128, vae_hidden=128, updates=20_000),
             batch_sac=dict(hidden=128), batch_sac_updates=10_000,
             distill=dict(PAPER_TIME["hopper"], updates=10_000, batch_per_task=4), episodes=2),
         "halfcheetah": dict(
             collect=dict(total_steps=30_000, learning_starts=2_000, hidden=128, update_ratio=0.5,
                          eval_every=2_000),
-            teacher=dict(hidden1=128, hidden2=128, vae_hidden=128, updates=10_000),
+            teacher=dict(hidden1=128, hidden2=128, vae_hidden=128, updates=20_000),
             batch_sac=dict(hidden=128), batch_sac_updates=10_000,
             distill=dict(embedding_dim=64, encoder_layers=2, encoder_width=128, q_layers=3, q_width=128,
                          updates=10_000, batch_per_task=4), episodes=2),
@@ -164,6 +164,13 @@ def versions() -> dict[str, str]:
 def write_json(path: Path, data) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(data, indent=2) + "\n")
+    os.replace(tmp, path)
+
+
+def write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        np.savez(f, **arrays)
     os.replace(tmp, path)
 
 
@@ -341,16 +348,57 @@ def checked(read, *args):
         raise BadInput(str(e).splitlines()[0]) from None
 
 
+NORMALIZED = "normalized = (R - R_random) / (R_reference - R_random)"
+
+
 def results_table(run: Path) -> Table:
+    """Per method: return (normalized) on each test task, the mean normalized score over them, and
+    the mean return over the train tasks and over the unseen sweep."""
     rows = checked(report.score_rows, run)
+    config = read_run(run)
+    references = {row["reference"] for row in rows if row["split"] != "sweep" and row["reference"]}
     table = Table(title=f"zero-shot returns: {run.name}", box=box.SIMPLE_HEAD,
-                  caption="normalized = (R - R_random) / (R_teacher - R_random), on train tasks")
-    for column in ("method", "task", "split", "return", "normalized"):
-        table.add_column(column, justify="right" if column in ("task", "return", "normalized") else "left")
-    for row in rows:
-        norm = "" if row["normalized"] is None else f"{row['normalized']:.2f}"
-        table.add_row(row["method"], f"{row['task']:.4g}", row["split"],
-                      f"{row['return_mean']:.1f} ± {row['return_std']:.1f}", norm)
+                  caption=f"return (normalized); {NORMALIZED}, reference: "
+                          f"{' or '.join(sorted(references)) or 'none yet'}")
+    table.add_column("method")
+    for task in config["test_tasks"]:
+        table.add_column(f"test {task:.4g}", justify="right")
+    for column in ("test normalized", "train return", "sweep return"):
+        table.add_column(column, justify="right")
+    methods = [m for m in [*report.METHOD_ORDER, *sorted({r["method"] for r in rows})] if
+               any(r["method"] == m for r in rows)]
+    for method in dict.fromkeys(methods):
+        mine = [r for r in rows if r["method"] == method]
+        cells, scores = [], []
+        for task in config["test_tasks"]:
+            row = next((r for r in mine if np.isclose(r["task"], task)), None)
+            if row is None:
+                cells.append("")
+                continue
+            norm = "" if row["normalized"] is None else f" ({row['normalized']:.2f})"
+            scores += [] if row["normalized"] is None else [row["normalized"]]
+            cells.append(f"{row['return_mean']:.1f}{norm}")
+        means = [np.mean([r["return_mean"] for r in mine if r["split"] == split]) if
+                 any(r["split"] == split for r in mine) else None for split in ("train", "sweep")]
+        table.add_row(method, *cells, f"{np.mean(scores):.2f}" if scores else "",
+                      *("" if m is None else f"{m:.1f}" for m in means))
+    return table
+
+
+def seed_table(runs: list[Path]) -> Table:
+    """Normalized score per method and test task, mean ± std over the given runs (seeds)."""
+    config = read_run(runs[0])
+    tasks = config["test_tasks"]
+    scores = checked(report.seed_scores, runs, tasks)
+    table = Table(title=f"normalized zero-shot score over {len(runs)} runs ({config['family']})",
+                  box=box.SIMPLE_HEAD, caption=f"mean ± std over runs; {NORMALIZED}")
+    table.add_column("method")
+    for task in tasks:
+        table.add_column(f"test {task:.4g}", justify="right")
+    table.add_column("runs", justify="right")
+    for method, per_task in scores.items():
+        cells = [f"{np.mean(v):.2f} ± {np.std(v):.2f}" if (v := per_task.get(t)) else "" for t in tasks]
+        table.add_row(method, *cells, str(max(len(v) for v in per_task.values())))
     return table
 
 
@@ -419,6 +467,11 @@ def extract_phase(run: Path, config: dict, progress: Progress) -> None:
                          value_check, chunks=10)
     sac.save_agent(baseline, run / "baselines" / "batch_sac.safetensors")
     write_text(run / "curves" / "batch_sac_value.csv", "\n".join(rows) + "\n")
+    if teacher["kind"] == "bcq":
+        # The second context-free baseline: one BCQ, with the teachers' settings, on all batches merged.
+        bar = progress.add_task("extract: BCQ (merged)", total=cfg.updates, status="")
+        merged_bcq = bcq.train([merged], max_action, cfg, seed + 4, device, bar_updater(progress, bar))
+        bcq.save_agent(merged_bcq, run / "baselines" / "bcq_merged.safetensors")
     mark_done(run, config, "extract", time.perf_counter() - start)
 
 
@@ -443,6 +496,37 @@ def distill_phase(run: Path, config: dict, progress: Progress) -> None:
     mark_done(run, config, "distill", time.perf_counter() - start)
 
 
+def oracle_phase(run: Path, config: dict, progress: Progress) -> None:
+    """The paper's comparison: SAC trained online from scratch on each test task, with the per-MDP
+    budget of the collect phase. It is the normalized score's reference and never trains tiMe."""
+    if "oracle" in phases_done(run):
+        console.print("oracle: already done")
+        return
+    start = time.perf_counter()
+    sac_cfg = sac.SACConfig(**config["phases"]["collect"])
+    env_kwargs = [{config["parameter"]: task} for task in config["test_tasks"]]
+    bar = progress.add_task("oracle: SAC on the test tasks", total=sac_cfg.total_steps, status="")
+
+    def on_progress(step: int, info: dict) -> None:
+        progress.update(bar, completed=step, status=f"{info['sps'] * len(env_kwargs):.0f} env steps/s")
+
+    agent, _, curve = sac.train_online(config["env_id"], env_kwargs, sac_cfg, config["seed"] + 50_000,
+                                       config["device"], on_progress)
+    (run / "oracle").mkdir(exist_ok=True)
+    (run / "curves").mkdir(exist_ok=True)
+    sac.save_agent(agent, run / "oracle" / "oracle.safetensors")
+    rows = "".join(f"{int(row[0])},{task:.6g},{row[1 + k]:.6g}\n"
+                   for k, task in enumerate(config["test_tasks"]) for row in curve)
+    write_text(run / "curves" / "oracle.csv", "env_steps,task,eval_return\n" + rows)
+    mark_done(run, config, "oracle", time.perf_counter() - start)
+
+
+def sweep_tasks(config: dict) -> list[float]:
+    """Unseen tasks across the whole interval: the midpoints between neighbouring train tasks."""
+    train = np.sort(np.asarray(config["train_tasks"], dtype=np.float64))
+    return ((train[:-1] + train[1:]) / 2).tolist()
+
+
 def evaluation_tasks(config: dict, tasks: list[float] | None) -> list[float]:
     fam = envs.FAMILIES[config["family"]]
     if tasks:
@@ -450,12 +534,84 @@ def evaluation_tasks(config: dict, tasks: list[float] | None) -> list[float]:
         if outside:
             raise BadInput(f"task {outside[0]:g} is outside {fam.name}'s interval [{fam.low:g}, {fam.high:g}]")
     else:
-        tasks = config["train_tasks"] + config["test_tasks"]
+        tasks = config["train_tasks"] + config["test_tasks"] + sweep_tasks(config)
     unique: list[float] = []
     for task in sorted(tasks):
         if not unique or not np.isclose(task, unique[-1]):
             unique.append(float(task))
     return unique
+
+
+class EmbeddingLog:
+    """tiMe's zero-shot agent, keeping every embedding it acts on (not the zero vector that opens
+    an episode), for the embedding-against-task figure."""
+
+    def __init__(self, agent: tiMe.ZeroShotAgent):
+        self.agent, self.env_index, self.embeddings = agent, [], []
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        informed = (self.agent.mask.sum(1) > 0).cpu().numpy()
+        self.env_index.append(np.flatnonzero(informed))
+        self.embeddings.append(self.agent.embedding().cpu().numpy()[informed])
+        return self.agent.act(obs)
+
+    def observe(self, *args) -> None:
+        self.agent.observe(*args)
+
+
+def split_of(task: float, config: dict) -> str:
+    if any(np.isclose(task, config["train_tasks"])):
+        return "train"
+    return "test" if any(np.isclose(task, config["test_tasks"])) else "sweep"
+
+
+def rows_of(tasks: list[float], among: list[float]) -> list[int]:
+    """For each task, the index of the same task in ``among`` (one agent per task there)."""
+    return [int(np.argmin(np.abs(np.asarray(among) - t))) for t in tasks]
+
+
+def load_checked(run: Path, config: dict, name: str, path: Path, load, k: int | None):
+    """A weights file of the run, checked against the run's env and its number of agents."""
+    obs_dim, act_dim, _ = env_spaces(config)
+    agent = checked(load, path, config["device"])
+    inner = getattr(agent, "agent", agent)  # tiMe.Teachers wraps its agent
+    if (inner.obs_dim, inner.act_dim) != (obs_dim, act_dim) or k not in (None, getattr(inner, "k", None)):
+        raise BadInput(f"{run}: the {name} weights do not fit this run's {config['mdps']} MDPs of "
+                       f"{config['env_id']}; re-run the phase that wrote {path.relative_to(run)}")
+    return agent
+
+
+def evaluation_methods(run: Path, config: dict, tasks: list[float], seed: int) -> tuple[dict, sac.SAC]:
+    """Each method's policy and the tasks it is evaluated on (the teachers and the oracle only on
+    the tasks they were trained on; tiMe and the context-free baselines everywhere), and the Batch
+    SAC baseline itself, whose value estimates are recorded too."""
+    _, act_dim, max_action = env_spaces(config)
+    model = load_checked(run, config, "model", run / "model" / "time.safetensors", tiMe.load_model, None)
+    teachers = load_checked(run, config, "teachers", run / "teachers" / "teachers.safetensors",
+                            tiMe.load_teachers, config["mdps"])
+    batch_sac_agent = load_checked(run, config, "Batch SAC baseline", run / "baselines" / "batch_sac.safetensors",
+                                   sac.load_agent, 1)
+    seen = [t for t in tasks if split_of(t, config) == "train"]
+    seen_rows = rows_of(seen, config["train_tasks"])
+    rng = np.random.default_rng(seed)
+    methods = {
+        "tiMe": (EmbeddingLog(tiMe.ZeroShotAgent(model, len(tasks), seed)), tasks),
+        "teacher": (tiMe.FixedPolicy(lambda o: teachers.act(o, seen_rows)), seen),
+        "batch_sac": (tiMe.FixedPolicy(lambda o: batch_sac_agent.act(o, deterministic=True)), tasks),
+    }
+    if config["phases"]["extract"]["teacher"]["kind"] == "bcq":
+        bcq_merged = load_checked(run, config, "merged BCQ baseline", run / "baselines" / "bcq_merged.safetensors",
+                                  bcq.load_agent, 1)
+        methods["bcq_merged"] = (tiMe.FixedPolicy(bcq_merged.act), tasks)
+    if "oracle" in phases_done(run):
+        oracle = load_checked(run, config, "oracle", run / "oracle" / "oracle.safetensors",
+                              tiMe.load_teachers, len(config["test_tasks"]))
+        tested = [t for t in tasks if any(np.isclose(t, config["test_tasks"]))]
+        tested_rows = rows_of(tested, config["test_tasks"])
+        methods["oracle"] = (tiMe.FixedPolicy(lambda o: oracle.act(o, tested_rows)), tested)
+    methods["random"] = (tiMe.FixedPolicy(lambda o: rng.uniform(-max_action, max_action, (len(o), act_dim))),
+                         tasks)
+    return methods, batch_sac_agent
 
 
 def evaluate_phase(run: Path, config: dict, progress: Progress, tasks: list[float] | None = None,
@@ -466,26 +622,9 @@ def evaluate_phase(run: Path, config: dict, progress: Progress, tasks: list[floa
     default_tasks = not tasks
     tasks = evaluation_tasks(config, tasks)
     episodes = episodes or config["phases"]["evaluate"]["episodes"]
-    device, seed, train_tasks = config["device"], config["seed"] + 40_000, config["train_tasks"]
-    obs_dim, act_dim, max_action = env_spaces(config)
-    model = checked(tiMe.load_model, run / "model" / "time.safetensors", device)
-    baseline = checked(sac.load_agent, run / "baselines" / "batch_sac.safetensors", device)
-    teachers = checked(tiMe.load_teachers, run / "teachers" / "teachers.safetensors", device)
-    for name, k, dims in (("model", None, (model.obs_dim, model.act_dim)),
-                          ("Batch SAC baseline", None, (baseline.obs_dim, baseline.act_dim)),
-                          ("teachers", teachers.k, (teachers.agent.obs_dim, teachers.agent.act_dim))):
-        if dims != (obs_dim, act_dim) or k not in (None, config["mdps"]):
-            raise BadInput(f"{run}: the {name} weights do not fit this run's {config['mdps']} MDPs of "
-                           f"{config['env_id']}; re-run `bmrl extract` / `bmrl distill` on it")
-    rng = np.random.default_rng(seed)
-    seen = [t for t in tasks if any(np.isclose(t, train_tasks))]
-    teacher_rows = [int(np.argmin(np.abs(np.asarray(train_tasks) - t))) for t in seen]
-    methods = {
-        "tiMe": (tiMe.ZeroShotAgent(model, len(tasks), seed), tasks),
-        "teacher": (tiMe.FixedPolicy(lambda o: teachers.act(o, teacher_rows)), seen),
-        "batch_sac": (tiMe.FixedPolicy(lambda o: baseline.act(o, deterministic=True)), tasks),
-        "random": (tiMe.FixedPolicy(lambda o: rng.uniform(-max_action, max_action, (len(o), act_dim))), tasks),
-    }
+    seed = config["seed"] + 40_000
+    methods, batch_sac_agent = evaluation_methods(run, config, tasks, seed)
+    obs_dim = env_spaces(config)[0]
     bar = progress.add_task("evaluate", total=len(methods), status="")
     records, trajectories = [], {}
     for method, (policy, method_tasks) in methods.items():
@@ -497,31 +636,30 @@ def evaluate_phase(run: Path, config: dict, progress: Progress, tasks: list[floa
         result = tiMe.run_episodes(policy, config["env_id"], env_kwargs, episodes, seed)
         for i, task in enumerate(method_tasks):
             returns = result["returns"][i]
-            record = {"method": method, "task": float(task),
-                      "split": "train" if any(np.isclose(task, train_tasks)) else "test",
+            record = {"method": method, "task": float(task), "split": split_of(task, config),
                       "episodes": episodes, "return_mean": float(returns.mean()),
                       "return_std": float(returns.std()), "returns": returns.tolist(),
                       "discounted_return_mean": float(result["discounted_returns"][i].mean())}
             if "mean_velocity" in result:
                 record["mean_velocity"] = float(result["mean_velocity"][i].mean())
             if method == "batch_sac":
-                record["value_estimate"] = float(baseline.value(result["trajectories"][i][:1])[0])
+                record["value_estimate"] = float(batch_sac_agent.value(result["trajectories"][i][:1])[0])
             records.append(record)
             if obs_dim == 2:  # the toy's trajectories are positions, worth a picture
                 trajectories[f"{method}/{task:.6g}"] = result["trajectories"][i]
         progress.advance(bar)
     (run / "eval").mkdir(exist_ok=True)
-    results_path = run / "eval" / "results.json"
     old = checked(report.load_results, run)
     fresh = {(r["method"], round(r["task"], 9)) for r in records}
     merged = [r for r in old if (r["method"], round(r["task"], 9)) not in fresh] + records
-    write_json(results_path, sorted(merged, key=lambda r: (r["method"], r["task"])))
+    write_json(run / "eval" / "results.json", sorted(merged, key=lambda r: (r["method"], r["task"])))
     if trajectories:
-        trajectories = {**checked(report.load_trajectories, run), **trajectories}
-        tmp = run / "eval" / "trajectories.npz.tmp"
-        with open(tmp, "wb") as f:
-            np.savez(f, **trajectories)
-        os.replace(tmp, run / "eval" / "trajectories.npz")
+        write_npz(run / "eval" / "trajectories.npz", {**checked(report.load_trajectories, run), **trajectories})
+    log = methods["tiMe"][0]
+    if default_tasks and log.embeddings:
+        write_npz(run / "eval" / "embeddings.npz", {
+            "tasks": np.asarray(tasks), "task_index": np.concatenate(log.env_index),
+            "embeddings": np.concatenate(log.embeddings)})
     if default_tasks:  # `evaluate --task ...` adds records but does not stand in for the phase
         mark_done(run, config, "evaluate", time.perf_counter() - start)
     return merged
@@ -607,14 +745,18 @@ def evaluate(
     run: Path = typer.Argument(..., help="a run folder with a distilled model"),
     task: list[float] = typer.Option(None, "--task", help="task value(s) to test (default: train and test tasks)"),
     episodes: int = typer.Option(None, help="episodes per task (default: the preset's)"),
+    oracle: bool = typer.Option(False, "--oracle", help="first train the oracle (SAC from scratch on each "
+                                "test task, the collect budget) if the run has none"),
     device: str = DEVICE,
 ) -> None:
-    """Zero-shot evaluation: tiMe, each MDP's teacher, Batch SAC on merged data, random."""
+    """Zero-shot evaluation: tiMe, each MDP's teacher, the oracle, the context-free baselines, random."""
     try:
         config = open_run(run, device)
         if episodes is not None and episodes < 1:
             raise BadInput(f"--episodes must be at least 1, got {episodes}")
         with progress_display() as progress:
+            if oracle:
+                oracle_phase(run, config, progress)
             evaluate_phase(run, config, progress, task, episodes)
         console.print(results_table(run))
     except BadInput as e:
@@ -622,13 +764,21 @@ def evaluate(
 
 
 @app.command("report")
-def report_command(run: Path = typer.Argument(..., help="a run folder with eval/results.json")) -> None:
+def report_command(runs: list[Path] = typer.Argument(..., help="run folder(s) with eval/results.json; "
+                                                      "several runs of one family get a table over seeds")) -> None:
     """Results table and figures (PNG in RUN/plots) from a run's files."""
     try:
-        open_run(run, "cpu")
-        require(run, "evaluate", "evaluate")
-        paths = checked(report.make_plots, run)
-        console.print(results_table(run))
+        families = set()
+        for run in runs:
+            families.add(open_run(run, "cpu")["family"])
+            require(run, "evaluate", "evaluate")
+        if len(families) > 1:
+            raise BadInput(f"the runs mix families ({', '.join(sorted(families))}); report one family at a time")
+        paths = [path for run in runs for path in checked(report.make_plots, run)]
+        for run in runs:
+            console.print(results_table(run))
+        if len(runs) > 1:
+            console.print(seed_table(runs))
     except BadInput as e:
         fail(str(e))
     for path in paths:
@@ -644,14 +794,18 @@ def run(
     device: str = typer.Option("auto", help="auto, cpu or cuda"),
     out: Path = typer.Option(None, help="run folder (default: runs/<family>-n<N>-s<seed>-<time>); "
                                         "an unfinished run there is resumed"),
+    oracle: bool = typer.Option(True, help="train the oracle (SAC from scratch on each test task) that "
+                                "normalized scores are measured against"),
 ) -> None:
-    """The whole pipeline: collect -> extract -> distill -> evaluate -> report."""
+    """The whole pipeline: collect -> extract -> distill -> oracle -> evaluate -> report."""
     try:
         folder, config = prepare_run(family, mdps, preset, seed, device, out)
         with progress_display() as progress:
             collect_phase(folder, config, progress)
             extract_phase(folder, config, progress)
             distill_phase(folder, config, progress)
+            if oracle:
+                oracle_phase(folder, config, progress)
             if "evaluate" not in phases_done(folder):
                 evaluate_phase(folder, config, progress)
         paths = checked(report.make_plots, folder)

@@ -1,7 +1,7 @@
 """Tables and figures from a run folder's files (only ``cli.py`` imports this).
 
-Reads ``eval/results.json``, ``eval/trajectories.npz`` and ``curves/`` and writes PNGs to
-``plots/``. Nothing here trains or acts: a report can be redrawn from the files alone.
+Reads ``eval/results.json``, ``eval/trajectories.npz``, ``eval/embeddings.npz`` and ``curves/`` and
+writes PNGs to ``plots/``. Nothing here trains or acts: a report can be redrawn from the files alone.
 """
 
 from __future__ import annotations
@@ -17,7 +17,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-METHOD_ORDER = ["tiMe", "teacher", "batch_sac", "random"]
+METHOD_ORDER = ["tiMe", "teacher", "oracle", "batch_sac", "bcq_merged", "random"]
+CONTEXT_FREE = ("batch_sac", "bcq_merged")
 
 
 def load_results(run: Path) -> list[dict]:
@@ -54,19 +55,20 @@ def normalized_score(value: float, random: float, reference: float) -> float | N
 
 
 def score_rows(run: Path) -> list[dict]:
-    """One row per (method, task) with its normalized score against the task's own teacher
-    (none on tasks unseen in training, which have no teacher)."""
+    """One row per (method, task) with its normalized score. The reference is the oracle (SAC
+    from scratch on that task, DESIGN.md) where the run has one, else the task's own teacher;
+    sweep tasks have neither and get no score."""
     records = load_results(run)
     by_key = {(r["method"], round(r["task"], 9)): r for r in records}
     rows = []
     for record in records:
         key = round(record["task"], 9)
         random = by_key.get(("random", key))
-        reference = by_key.get(("teacher", key))
+        reference = by_key.get(("oracle", key)) or by_key.get(("teacher", key))
         score = None
         if random and reference:
             score = normalized_score(record["return_mean"], random["return_mean"], reference["return_mean"])
-        rows.append({**record, "normalized": score})
+        rows.append({**record, "normalized": score, "reference": reference["method"] if reference else None})
     rank = {m: i for i, m in enumerate(METHOD_ORDER)}
     return sorted(rows, key=lambda r: (rank.get(r["method"], len(rank)), r["task"]))
 
@@ -91,7 +93,7 @@ def plot_returns(run: Path, out: Path) -> Path | None:
         got = sorted((r for r in rows if r["method"] == method), key=lambda r: r["task"])
         line = ax.errorbar([r["task"] for r in got], [r["return_mean"] for r in got],
                            yerr=[r["return_std"] for r in got], marker="o", ms=4, capsize=2, label=method)
-        unseen = [r for r in got if r["split"] == "test"]
+        unseen = [r for r in got if r["split"] != "train"]
         ax.plot([r["task"] for r in unseen], [r["return_mean"] for r in unseen], "o", ms=9, mfc="none",
                 color=line[0].get_color())
     ax.set_xlabel(json.loads((run / "config.json").read_text())["parameter"])
@@ -165,8 +167,107 @@ def plot_batch_sac_value(run: Path, out: Path) -> Path | None:
     return save(fig, out / "batch_sac_value.png")
 
 
+def seed_scores(runs: list[Path], tasks: list[float]) -> dict[str, dict[float, list[float]]]:
+    """Normalized score per method and task, one value per run (seed) that has it."""
+    scores: dict[str, dict[float, list[float]]] = {}
+    for run in runs:
+        for row in score_rows(run):
+            task = next((t for t in tasks if np.isclose(t, row["task"])), None)
+            if task is not None and row["normalized"] is not None:
+                scores.setdefault(row["method"], {}).setdefault(task, []).append(row["normalized"])
+    rank = {m: i for i, m in enumerate(METHOD_ORDER)}
+    return dict(sorted(scores.items(), key=lambda item: rank.get(item[0], len(rank))))
+
+
+def plot_oracle_curves(run: Path, out: Path) -> Path | None:
+    """Figure 3: the oracle's return against its env steps on each test task, the zero-shot
+    returns of tiMe and the baselines as horizontal lines (they spend no steps on that task)."""
+    path = run / "curves" / "oracle.csv"
+    if not path.exists():
+        return None
+    curve = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+    records = load_results(run)
+    tasks = sorted(set(curve[:, 1]))
+    fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks), 3.6), squeeze=False)
+    for ax, task in zip(axes[0], tasks):
+        rows = curve[np.isclose(curve[:, 1], task)]
+        ax.plot(rows[:, 0], rows[:, 2], "k-", label="SAC from scratch (oracle)")
+        for method, style in (("tiMe", "-"), ("batch_sac", "--"), ("bcq_merged", "-."), ("random", ":")):
+            got = [r for r in records if r["method"] == method and np.isclose(r["task"], task, atol=1e-4)]
+            if got:
+                ax.axhline(got[0]["return_mean"], ls=style, lw=1.5, color=f"C{METHOD_ORDER.index(method)}",
+                           label=f"{method} (zero-shot)")
+        ax.set_title(f"test task {task:.4g}")
+        ax.set_xlabel("oracle's env steps on this task")
+    axes[0, 0].set_ylabel("episode return")
+    axes[0, 0].legend(fontsize=7)
+    return save(fig, out / "oracle_curves.png")
+
+
+def plot_velocity_sweep(run: Path, out: Path) -> Path | None:
+    """Achieved mean forward velocity against the target, over train, test and sweep tasks."""
+    records = [r for r in load_results(run) if "mean_velocity" in r]
+    if not records:
+        return None
+    config = json.loads((run / "config.json").read_text())
+    fig, ax = plt.subplots(figsize=(5.5, 5))
+    low, high = min(config["train_tasks"]), max(config["train_tasks"])
+    ax.plot([low, high], [low, high], color="grey", lw=1, label="target")
+    for method in METHOD_ORDER:
+        got = sorted((r for r in records if r["method"] == method), key=lambda r: r["task"])
+        if got and method != "random":
+            ax.plot([r["task"] for r in got], [r["mean_velocity"] for r in got], "o-" if len(got) > 3 else "o",
+                    ms=3.5, lw=1, color=f"C{METHOD_ORDER.index(method)}", label=method)
+    ax.plot(config["train_tasks"], np.full(len(config["train_tasks"]), low), "|", color="k", ms=12,
+            label="train tasks")
+    ax.set_xlabel(f"target {config['parameter']}")
+    ax.set_ylabel("achieved mean velocity")
+    ax.set_title("velocity sweep (unseen tasks between the ticks)")
+    ax.legend(fontsize=8)
+    return save(fig, out / "velocity_sweep.png")
+
+
+def load_embeddings(run: Path) -> dict[str, np.ndarray]:
+    path = run / "eval" / "embeddings.npz"
+    if not path.exists():
+        return {}
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return {key: data[key] for key in ("tasks", "task_index", "embeddings")}
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
+        raise ValueError(f"{path}: not a readable embeddings file ({e})") from None
+
+
+def plot_embedding(run: Path, out: Path) -> Path | None:
+    """The inferred MDP embedding's first principal component against the true task parameter:
+    mean and std over the steps of tiMe's evaluation episodes."""
+    data = load_embeddings(run)
+    if not data or len(data["embeddings"]) < 2:
+        return None
+    centred = data["embeddings"] - data["embeddings"].mean(0)
+    _, singular, directions = np.linalg.svd(centred, full_matrices=False)
+    pc1 = centred @ directions[0]
+    explained = singular[0] ** 2 / max((singular**2).sum(), 1e-12)
+    config = json.loads((run / "config.json").read_text())
+    fig, ax = plt.subplots(figsize=(5.5, 4))
+    for seen, marker, label in ((True, "o", "train task"), (False, "s", "unseen task")):
+        index = [i for i, t in enumerate(data["tasks"]) if bool(np.isclose(t, config["train_tasks"]).any()) == seen]
+        index = [i for i in index if (data["task_index"] == i).any()]
+        if index:
+            means = [pc1[data["task_index"] == i].mean() for i in index]
+            stds = [pc1[data["task_index"] == i].std() for i in index]
+            ax.errorbar(data["tasks"][index], means, yerr=stds, fmt=marker, ms=4, capsize=2, label=label,
+                        mfc="none" if not seen else None)
+    ax.set_xlabel(config["parameter"])
+    ax.set_ylabel(f"embedding PC1 ({explained:.0%} of variance)")
+    ax.set_title("tiMe's inferred MDP embedding")
+    ax.legend(fontsize=8)
+    return save(fig, out / "embedding.png")
+
+
 def make_plots(run: Path) -> list[Path]:
     out = run / "plots"
     out.mkdir(exist_ok=True)
-    drawn = [plot(run, out) for plot in (plot_returns, plot_sac_curves, plot_trajectories, plot_batch_sac_value)]
+    drawn = [plot(run, out) for plot in (plot_returns, plot_oracle_curves, plot_velocity_sweep, plot_embedding,
+                                         plot_sac_curves, plot_trajectories, plot_batch_sac_value)]
     return [p for p in drawn if p is not None]

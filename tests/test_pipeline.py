@@ -34,18 +34,22 @@ def smoke_run(tmp_path_factory):
 def test_run_point_smoke_writes_every_output(smoke_run):
     records = json.loads((smoke_run / "eval" / "results.json").read_text())
     methods = {r["method"] for r in records}
-    assert methods == {"tiMe", "teacher", "batch_sac", "random"}
+    assert methods == {"tiMe", "teacher", "oracle", "batch_sac", "random"}  # the toy has no BCQ
     for record in records:
         assert set(record) >= {"method", "task", "split", "episodes", "return_mean", "return_std", "returns"}
         assert len(record["returns"]) == record["episodes"]
         assert np.isclose(record["return_mean"], np.mean(record["returns"]))
-    assert {r["task"] for r in records if r["method"] == "tiMe"} == pytest.approx([0, np.pi / 2, np.pi])
+    # train tasks (the toy's test tasks too) and the unseen midpoints between them
+    assert sorted({r["task"] for r in records if r["method"] == "tiMe"}) == pytest.approx(
+        [0, np.pi / 4, np.pi / 2, 3 * np.pi / 4, np.pi])
+    assert {r["split"] for r in records if r["task"] in (np.pi / 4, 3 * np.pi / 4)} == {"sweep"}
+    assert sorted(r["task"] for r in records if r["method"] == "oracle") == pytest.approx([0, np.pi / 2, np.pi])
     assert all("value_estimate" in r for r in records if r["method"] == "batch_sac")
-    for name in ("returns", "trajectories", "batch_sac_value", "sac_curves"):
+    for name in ("returns", "trajectories", "batch_sac_value", "sac_curves", "oracle_curves", "embedding"):
         png = smoke_run / "plots" / f"{name}.png"
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     done = json.loads((smoke_run / "phases.json").read_text())
-    assert list(done) == ["collect", "extract", "distill", "evaluate"]
+    assert list(done) == ["collect", "extract", "distill", "oracle", "evaluate"]
     assert not list(smoke_run.rglob("*.tmp"))
 
 
@@ -71,8 +75,8 @@ def test_evaluate_accepts_any_task_in_the_interval_and_keeps_other_records(smoke
     assert result.exit_code == 0, result.output
     records = json.loads((run / "eval" / "results.json").read_text())
     tiMe_tasks = sorted(r["task"] for r in records if r["method"] == "tiMe")
-    assert tiMe_tasks == pytest.approx(sorted([0, 0.5, np.pi / 2, 2.0, np.pi]))
-    assert all(r["split"] == "test" for r in records if r["task"] in (0.5, 2.0))
+    assert tiMe_tasks == pytest.approx(sorted([0, np.pi / 4, 0.5, np.pi / 2, 2.0, 3 * np.pi / 4, np.pi]))
+    assert all(r["split"] == "sweep" for r in records if r["task"] in (0.5, 2.0))
     assert_bad_input(invoke("evaluate", run, "--task", "4.0"), "outside point's interval")
 
 
@@ -133,4 +137,29 @@ def test_run_halfcheetah_smoke_with_bcq_teachers(tmp_path):
     test_tasks = {r["task"] for r in records if r["split"] == "test"}
     assert sorted(test_tasks) == pytest.approx([0.475, 1.075, 1.475])
     assert all("mean_velocity" in r for r in records)
+    assert {r["method"] for r in records} == {"tiMe", "teacher", "oracle", "batch_sac", "bcq_merged", "random"}
+    assert {r["split"] for r in records if r["method"] == "bcq_merged"} == {"train", "test", "sweep"}
     assert (out / "teachers" / "teachers.safetensors").exists()
+    assert (out / "plots" / "velocity_sweep.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_oracle_curve_format_and_evaluate_oracle_on_a_run_without_one(tmp_path):
+    out = tmp_path / "no-oracle"
+    result = invoke("run", "point", "--preset", "smoke", "--no-oracle", "--out", out)
+    assert result.exit_code == 0, result.output
+    records = json.loads((out / "eval" / "results.json").read_text())
+    assert "oracle" not in {r["method"] for r in records} and not (out / "curves" / "oracle.csv").exists()
+    result = invoke("evaluate", out, "--oracle")
+    assert result.exit_code == 0, result.output
+    lines = (out / "curves" / "oracle.csv").read_text().splitlines()
+    assert lines[0] == "env_steps,task,eval_return"
+    curve = np.loadtxt(lines[1:], delimiter=",", ndmin=2)
+    config = json.loads((out / "config.json").read_text())
+    collect = config["phases"]["collect"]
+    for task in config["test_tasks"]:  # one curve per test task, on the collect phase's budget
+        steps = curve[np.isclose(curve[:, 1], task), 0]
+        assert steps.tolist() == list(range(collect["eval_every"], collect["total_steps"] + 1, collect["eval_every"]))
+    assert np.isfinite(curve[:, 2]).all()
+    records = json.loads((out / "eval" / "results.json").read_text())
+    assert sorted(r["task"] for r in records if r["method"] == "oracle") == pytest.approx(config["test_tasks"])
+    assert "oracle" in json.loads((out / "phases.json").read_text())

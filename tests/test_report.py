@@ -1,0 +1,102 @@
+"""report.py on fabricated run folders: the normalized-score arithmetic and every figure."""
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+import cli
+import report
+
+TRAIN, TEST = [0.0, 1.0, 2.0], [0.5, 1.5]
+
+
+def record(method, task, ret, split, **extra):
+    return {"method": method, "task": task, "split": split, "episodes": 2, "return_mean": ret,
+            "return_std": 1.0, "returns": [ret - 1, ret + 1], **extra}
+
+
+def fabricated_run(path, tiMe_test_returns=(-100.0, -100.0)):
+    """A halfcheetah-like run folder with hand-made results, curves and embeddings."""
+    (path / "eval").mkdir(parents=True)
+    (path / "curves").mkdir()
+    (path / "config.json").write_text(json.dumps({
+        "bmrl_run": 1, "family": "halfcheetah", "env_id": "bmrl/HalfCheetahVel-v0", "parameter": "target_velocity",
+        "mdps": 3, "train_tasks": TRAIN, "test_tasks": TEST, "preset": "smoke", "seed": 0, "device": "cpu",
+        "phases": {}}))
+    (path / "phases.json").write_text(json.dumps({p: {"wall_s": 1.0} for p in
+                                                  ("collect", "extract", "distill", "oracle", "evaluate")}))
+    records = []
+    for task in TRAIN:
+        records += [record("tiMe", task, -60.0, "train", mean_velocity=task * 0.9),
+                    record("teacher", task, -40.0, "train", mean_velocity=task),
+                    record("random", task, -240.0, "train", mean_velocity=0.0)]
+    for task, tiMe_return in zip(TEST, tiMe_test_returns):
+        records += [record("tiMe", task, tiMe_return, "test", mean_velocity=task * 0.9),
+                    record("oracle", task, -50.0, "test", mean_velocity=task),
+                    record("batch_sac", task, -150.0, "test", mean_velocity=0.1),
+                    record("random", task, -200.0, "test", mean_velocity=0.0)]
+    records += [record("tiMe", 0.25, -70.0, "sweep", mean_velocity=0.2),
+                record("random", 0.25, -210.0, "sweep", mean_velocity=0.0)]
+    (path / "eval" / "results.json").write_text(json.dumps(records))
+    rows = [f"{step},{task},{-200 + step / 10}" for task in TEST for step in (100, 200, 300)]
+    (path / "curves" / "oracle.csv").write_text("env_steps,task,eval_return\n" + "\n".join(rows) + "\n")
+    for k in range(3):
+        (path / "curves" / f"task_{k:02d}.csv").write_text("env_steps,eval_return\n100,-90\n200,-60\n")
+    tasks = np.asarray(TRAIN + TEST + [0.25])
+    index = np.repeat(np.arange(len(tasks)), 5)
+    embeddings = np.random.default_rng(0).normal(size=(len(index), 4)) * 0.01
+    embeddings[:, 0] += tasks[index]  # the embedding's main direction tracks the task
+    np.savez(path / "eval" / "embeddings.npz", tasks=tasks, task_index=index, embeddings=embeddings)
+    return path
+
+
+def test_normalized_score_arithmetic():
+    assert report.normalized_score(-100.0, -200.0, -50.0) == pytest.approx(100 / 150)
+    assert report.normalized_score(-50.0, -200.0, -50.0) == pytest.approx(1.0)
+    assert report.normalized_score(-200.0, -200.0, -50.0) == pytest.approx(0.0)
+    assert report.normalized_score(-300.0, -200.0, -50.0) == pytest.approx(-100 / 150)
+    assert report.normalized_score(-100.0, -50.0, -50.0) is None  # a reference no better than random
+
+
+def test_score_rows_use_the_oracle_on_test_tasks_and_the_teacher_on_train_tasks(tmp_path):
+    rows = report.score_rows(fabricated_run(tmp_path / "run"))
+    get = {(r["method"], r["task"]): r for r in rows}
+    assert get[("tiMe", 0.5)]["normalized"] == pytest.approx(100 / 150)
+    assert get[("tiMe", 0.5)]["reference"] == "oracle"
+    assert get[("batch_sac", 1.5)]["normalized"] == pytest.approx(50 / 150)
+    assert get[("tiMe", 1.0)]["normalized"] == pytest.approx(180 / 200)  # (-60 + 240) / (-40 + 240)
+    assert get[("tiMe", 1.0)]["reference"] == "teacher"
+    assert get[("tiMe", 0.25)]["normalized"] is None  # a sweep task has no reference
+    assert [r["method"] for r in rows][:3] == ["tiMe"] * 3  # report order: tiMe first
+
+
+def test_seed_scores_over_runs(tmp_path):
+    runs = [fabricated_run(tmp_path / "a", (-100.0, -50.0)), fabricated_run(tmp_path / "b", (-150.0, -50.0))]
+    scores = report.seed_scores(runs, TEST)
+    assert scores["tiMe"][0.5] == pytest.approx([100 / 150, 50 / 150])
+    assert scores["tiMe"][1.5] == pytest.approx([1.0, 1.0])
+    assert list(scores)[0] == "tiMe"
+
+
+def test_report_draws_every_figure_from_the_files_alone(tmp_path):
+    run = fabricated_run(tmp_path / "run")
+    paths = report.make_plots(run)
+    names = {p.name for p in paths}
+    assert names == {"returns.png", "oracle_curves.png", "velocity_sweep.png", "embedding.png", "sac_curves.png"}
+    for path in paths:
+        data = path.read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5_000
+    assert not list(run.rglob("*.tmp"))
+
+
+def test_report_command_tables_one_run_and_several(tmp_path):
+    runs = [fabricated_run(tmp_path / "a", (-100.0, -50.0)), fabricated_run(tmp_path / "b", (-150.0, -50.0))]
+    result = CliRunner().invoke(cli.app, ["report", *map(str, runs)])
+    assert result.exit_code == 0, result.output
+    assert "-100.0 (0.67)" in result.output  # one run: return (normalized) per test task
+    assert "0.50 ± 0.17" in result.output  # over runs: tiMe at 0.5 is 0.67 and 0.33
+    (tmp_path / "a" / "eval" / "embeddings.npz").write_bytes(b"not an npz")
+    result = CliRunner().invoke(cli.app, ["report", str(tmp_path / "a")])
+    assert result.exit_code == 2 and "not a readable embeddings file" in result.output
