@@ -265,10 +265,26 @@ def prepare_run(family: str, mdps: int | None, preset: str, seed: int, device: s
     return out, config
 
 
+class LoggedProgress(Progress):
+    """Rich progress bars; where the output is no terminal (a log file, CI), which Rich leaves blank
+    until the end, it also prints a plain line at every tenth of each bar."""
+
+    def update(self, task_id, **kwargs) -> None:
+        super().update(task_id, **kwargs)
+        if self.console.is_terminal:
+            return
+        task = next(t for t in self.tasks if t.id == task_id)
+        tenth = int(10 * task.completed / task.total) if task.total else 0
+        if tenth > task.fields.get("logged_tenth", 0):
+            task.fields["logged_tenth"] = tenth
+            self.console.print(f"{task.description}: {task.completed:.0f}/{task.total:.0f} "
+                               f"{task.fields.get('status', '')} ({task.elapsed or 0:.0f} s)", highlight=False)
+
+
 def progress_display() -> Progress:
-    return Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-                    TextColumn("{task.fields[status]}"), TimeElapsedColumn(), TimeRemainingColumn(),
-                    console=console)
+    return LoggedProgress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                          TextColumn("{task.fields[status]}"), TimeElapsedColumn(), TimeRemainingColumn(),
+                          console=console)
 
 
 # --------------------------------------------------------------------------- phases
