@@ -92,7 +92,8 @@ def plot_returns(run: Path, out: Path) -> Path | None:
     for method in methods:
         got = sorted((r for r in rows if r["method"] == method), key=lambda r: r["task"])
         line = ax.errorbar([r["task"] for r in got], [r["return_mean"] for r in got],
-                           yerr=[r["return_std"] for r in got], marker="o", ms=4, capsize=2, label=method)
+                           yerr=[r["return_std"] for r in got], marker="o", ms=4, capsize=2, label=method,
+                           ls="none" if method == "oracle" else "-")  # the oracle exists at the test tasks only
         unseen = [r for r in got if r["split"] != "train"]
         ax.plot([r["task"] for r in unseen], [r["return_mean"] for r in unseen], "o", ms=9, mfc="none",
                 color=line[0].get_color())

@@ -147,6 +147,7 @@ def test_oracle_curve_format_and_evaluate_oracle_on_a_run_without_one(tmp_path):
     out = tmp_path / "no-oracle"
     result = invoke("run", "point", "--preset", "smoke", "--no-oracle", "--out", out)
     assert result.exit_code == 0, result.output
+    assert "collect (SAC): 600/600" in result.output  # no terminal: progress comes as plain lines
     records = json.loads((out / "eval" / "results.json").read_text())
     assert "oracle" not in {r["method"] for r in records} and not (out / "curves" / "oracle.csv").exists()
     result = invoke("evaluate", out, "--oracle")
