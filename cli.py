@@ -79,6 +79,12 @@ PAPER_TIME = {
 # higher, cosine-annealed learning rate fits Q_S to the precision random shooting needs, and a
 # tenth of the samples with an empty context teach Q_S the zero embedding that opens each episode.
 TOY_DISTILL = dict(lr=1e-3, cosine_decay=True, batch_per_task=128, empty_context_fraction=0.1)
+# Departures of the MuJoCo `default` presets from appendix B, all to fit 90 minutes on a 2-core CPU
+# (BENCHMARKS.md has the measured wall times): SAC hidden 128 instead of 256 and 0.5 updates per env
+# step instead of 1; 40k (hopper) and 30k (halfcheetah) env steps per MDP instead of 1M and 60k; BCQ
+# 20k updates at 128-wide networks and VAE instead of 400-300 / 750; tiMe 10k updates instead of
+# 200k, 4 transitions per MDP per minibatch instead of 2, and on halfcheetah a 2x128 set encoder and
+# 3x128 Q_S instead of 7x512 and 8x512. The oracle always gets the collect phase's budget.
 PRESETS: dict[str, dict[str, dict]] = {
     "smoke": {
         "point": dict(
@@ -381,19 +387,18 @@ def results_table(run: Path) -> Table:
         table.add_column(f"test {task:.4g}", justify="right")
     for column in ("test normalized", "train return", "sweep return"):
         table.add_column(column, justify="right")
-    methods = [m for m in [*report.METHOD_ORDER, *sorted({r["method"] for r in rows})] if
-               any(r["method"] == m for r in rows)]
-    for method in dict.fromkeys(methods):
+    for method in dict.fromkeys(r["method"] for r in rows):  # score_rows gives the report's order
         mine = [r for r in rows if r["method"] == method]
         cells, scores = [], []
         for task in config["test_tasks"]:
             row = next((r for r in mine if np.isclose(r["task"], task)), None)
             if row is None:
                 cells.append("")
-                continue
-            norm = "" if row["normalized"] is None else f" ({row['normalized']:.2f})"
-            scores += [] if row["normalized"] is None else [row["normalized"]]
-            cells.append(f"{row['return_mean']:.1f}{norm}")
+            elif row["normalized"] is None:
+                cells.append(f"{row['return_mean']:.1f}")
+            else:
+                scores.append(row["normalized"])
+                cells.append(f"{row['return_mean']:.1f} ({row['normalized']:.2f})")
         means = [np.mean([r["return_mean"] for r in mine if r["split"] == split]) if
                  any(r["split"] == split for r in mine) else None for split in ("train", "sweep")]
         table.add_row(method, *cells, f"{np.mean(scores):.2f}" if scores else "",
