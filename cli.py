@@ -572,9 +572,10 @@ class EmbeddingLog:
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         informed = (self.agent.mask.sum(1) > 0).cpu().numpy()
+        actions = self.agent.act(obs)
         self.env_index.append(np.flatnonzero(informed))
-        self.embeddings.append(self.agent.embedding().cpu().numpy()[informed])
-        return self.agent.act(obs)
+        self.embeddings.append(self.agent.last_embedding.cpu().numpy()[informed])
+        return actions
 
     def observe(self, *args) -> None:
         self.agent.observe(*args)
@@ -675,7 +676,8 @@ def evaluate_phase(run: Path, config: dict, progress: Progress, tasks: list[floa
     merged = [r for r in old if (r["method"], round(r["task"], 9)) not in fresh] + records
     write_json(run / "eval" / "results.json", sorted(merged, key=lambda r: (r["method"], r["task"])))
     if trajectories:
-        write_npz(run / "eval" / "trajectories.npz", {**checked(report.load_trajectories, run), **trajectories})
+        old_trajectories = checked(report.load_eval_arrays, run, "trajectories")
+        write_npz(run / "eval" / "trajectories.npz", {**old_trajectories, **trajectories})
     log = methods["tiMe"][0]
     if default_tasks and log.embeddings:
         write_npz(run / "eval" / "embeddings.npz", {

@@ -18,7 +18,6 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 METHOD_ORDER = ["tiMe", "teacher", "oracle", "batch_sac", "bcq_merged", "random"]
-CONTEXT_FREE = ("batch_sac", "bcq_merged")
 
 
 def load_results(run: Path) -> list[dict]:
@@ -35,16 +34,16 @@ def load_results(run: Path) -> list[dict]:
     return records
 
 
-def load_trajectories(run: Path) -> dict[str, np.ndarray]:
-    """eval/trajectories.npz as a dict ({} if absent); ValueError if it is damaged."""
-    path = run / "eval" / "trajectories.npz"
+def load_eval_arrays(run: Path, name: str, keys: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
+    """eval/<name>.npz as a dict ({} if absent; only ``keys`` if given); ValueError if it is damaged."""
+    path = run / "eval" / f"{name}.npz"
     if not path.exists():
         return {}
     try:
         with np.load(path, allow_pickle=False) as data:
-            return {key: data[key] for key in data.files}
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
-        raise ValueError(f"{path}: not a readable trajectories file ({e})") from None
+            return {key: data[key] for key in (keys or data.files)}
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
+        raise ValueError(f"{path}: not a readable {name} file ({e})") from None
 
 
 def normalized_score(value: float, random: float, reference: float) -> float | None:
@@ -124,7 +123,7 @@ def plot_sac_curves(run: Path, out: Path) -> Path | None:
 
 def plot_trajectories(run: Path, out: Path) -> Path | None:
     """Figure 2 (middle, right): where Batch SAC and tiMe go in each toy MDP."""
-    trajectories = load_trajectories(run)
+    trajectories = load_eval_arrays(run, "trajectories")
     if not trajectories:
         return None
     methods = [m for m in ("batch_sac", "tiMe", "teacher") if any(k.startswith(m + "/") for k in trajectories)]
@@ -228,21 +227,10 @@ def plot_velocity_sweep(run: Path, out: Path) -> Path | None:
     return save(fig, out / "velocity_sweep.png")
 
 
-def load_embeddings(run: Path) -> dict[str, np.ndarray]:
-    path = run / "eval" / "embeddings.npz"
-    if not path.exists():
-        return {}
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            return {key: data[key] for key in ("tasks", "task_index", "embeddings")}
-    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
-        raise ValueError(f"{path}: not a readable embeddings file ({e})") from None
-
-
 def plot_embedding(run: Path, out: Path) -> Path | None:
     """The inferred MDP embedding's first principal component against the true task parameter:
     mean and std over the steps of tiMe's evaluation episodes."""
-    data = load_embeddings(run)
+    data = load_eval_arrays(run, "embeddings", ("tasks", "task_index", "embeddings"))
     if not data or len(data["embeddings"]) < 2:
         return None
     centred = data["embeddings"] - data["embeddings"].mean(0)

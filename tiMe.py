@@ -325,6 +325,7 @@ class ZeroShotAgent:
         self.context = torch.zeros(n_envs, c, model.transition_dim, device=self.device)
         self.mask = torch.zeros(n_envs, c, device=self.device)
         self.generator = torch.Generator(device=self.device).manual_seed(seed)  # candidate actions
+        self.last_embedding: torch.Tensor | None = None
 
     @torch.no_grad()
     def embedding(self) -> torch.Tensor:
@@ -335,6 +336,7 @@ class ZeroShotAgent:
         model, cfg = self.model, self.model.config
         obs_t = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
         embedding = self.embedding()
+        self.last_embedding = embedding  # what this action was conditioned on, for the report's figure
         n = cfg.act_candidates if model.bcq_heads else cfg.shooting_candidates
         repeat = lambda x: x[:, None].expand(-1, n, -1)  # noqa: E731
         if model.bcq_heads:
