@@ -35,6 +35,7 @@ import torch.nn as nn
 from safetensors.torch import load_file, save_file
 
 BUFFER_KEYS = ("obs", "actions", "rewards", "next_obs", "terminations", "truncations")
+PRECISIONS = ("fp32", "bf16")
 
 
 def _doc(default, help: str):
@@ -58,6 +59,11 @@ class BCQConfig:
     target_candidates: int = _doc(10, "actions proposed at the next state for the target")
     act_candidates: int = _doc(10, "actions proposed when acting")
     kl_weight: float = _doc(0.5, "weight of the VAE's KL term")
+    precision: str = _doc("fp32", "fp32, or bf16: updates under bfloat16 autocast, critic outputs in fp32")
+
+    def __post_init__(self):
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
 
 
 # --------------------------------------------------------------------------- networks
@@ -66,23 +72,31 @@ class BCQConfig:
 class VectorizedLinear(nn.Module):
     """K independent linear layers: [K, B, in] -> [K, B, out] with one batched matmul."""
 
-    def __init__(self, members: int, in_features: int, out_features: int):
+    def __init__(self, members: int, in_features: int, out_features: int, fp32: bool = False):
         super().__init__()
         self.weight = nn.Parameter(torch.empty(members, in_features, out_features))
         self.bias = nn.Parameter(torch.empty(members, 1, out_features))
         bound = 1.0 / math.sqrt(in_features)  # nn.Linear's default initialisation
         nn.init.uniform_(self.weight, -bound, bound)
         nn.init.uniform_(self.bias, -bound, bound)
+        self.fp32 = fp32
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return torch.baddbmm(self.bias, x, self.weight)
+    def forward(self, x: torch.Tensor, members: int | None = None) -> torch.Tensor:
+        """``members``: use only the first that many members."""
+        weight, bias = self.weight[:members], self.bias[:members]
+        if self.fp32 and x.dtype != torch.float32:  # bf16 hidden activations, an fp32 output
+            with torch.autocast(x.device.type, enabled=False):
+                return torch.baddbmm(bias, x.float(), weight)
+        return torch.baddbmm(bias, x, weight)
 
 
-def vectorized_mlp(members: int, sizes: list[int]) -> nn.Sequential:
+def vectorized_mlp(members: int, sizes: list[int], fp32_output: bool = False) -> nn.Sequential:
+    """ReLU MLP of K members; ``fp32_output`` keeps its last layer in float32 under bf16 autocast."""
     layers: list[nn.Module] = []
     for i, (n_in, n_out) in enumerate(zip(sizes[:-1], sizes[1:])):
-        layers.append(VectorizedLinear(members, n_in, n_out))
-        if i < len(sizes) - 2:
+        last = i == len(sizes) - 2
+        layers.append(VectorizedLinear(members, n_in, n_out, fp32=fp32_output and last))
+        if not last:
             layers.append(nn.ReLU())
     return nn.Sequential(*layers)
 
@@ -105,7 +119,9 @@ class TwinCritic(nn.Module):
     def __init__(self, k, obs_dim, act_dim, config: BCQConfig):
         super().__init__()
         self.k = k
-        self.net = vectorized_mlp(2 * k, [obs_dim + act_dim, config.hidden1, config.hidden2, 1])
+        # bf16's spacing at |Q| ~ 100 is 0.5, coarser than the TD errors and action gaps Q must resolve
+        self.net = vectorized_mlp(2 * k, [obs_dim + act_dim, config.hidden1, config.hidden2, 1],
+                                  fp32_output=True)
 
     def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """[K, B, obs], [K, B, act] -> [2, K, B, 1]."""
@@ -115,11 +131,8 @@ class TwinCritic(nn.Module):
     def q1(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Q1 alone, [K, B, 1]: BCQ acts and trains its perturbation model on Q1."""
         x = torch.cat([obs, actions], -1)
-        for layer in self.net:
-            if isinstance(layer, VectorizedLinear):  # the first K members are the Q1s
-                x = torch.baddbmm(layer.bias[: self.k], x, layer.weight[: self.k])
-            else:
-                x = layer(x)
+        for layer in self.net:  # the first K members are the Q1s
+            x = layer(x, self.k) if isinstance(layer, VectorizedLinear) else layer(x)
         return x
 
 
@@ -165,27 +178,34 @@ class BCQ(nn.Module):
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.perturbation_target.requires_grad_(False)
         self.critic_target.requires_grad_(False)
-        self.generator_opt = torch.optim.Adam(self.generator.parameters(), lr=config.lr)
-        self.perturbation_opt = torch.optim.Adam(self.perturbation.parameters(), lr=config.lr)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=config.lr)
+        # fused: Adam in one kernel per optimizer, about 10% of a K = 29 update on a CPU (BENCHMARKS.md)
+        self.generator_opt = torch.optim.Adam(self.generator.parameters(), lr=config.lr, fused=True)
+        self.perturbation_opt = torch.optim.Adam(self.perturbation.parameters(), lr=config.lr, fused=True)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=config.lr, fused=True)
 
     def perturb(self, obs, actions, target: bool = False) -> torch.Tensor:
         model = self.perturbation_target if target else self.perturbation
         return (actions + model(obs, actions)).clamp(-self.max_action, self.max_action)
+
+    def autocast(self, device: torch.device):
+        """bf16 precision: the forward passes' matmuls in bfloat16 (AMX on CPUs, tensor cores on
+        GPUs) while weights, gradients and Adam stay float32. Backward follows the forward's dtypes."""
+        return torch.autocast(device.type, torch.bfloat16, enabled=self.config.precision == "bf16")
 
     def update(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """One gradient step of every agent on its own minibatch; returns per-task losses [K]."""
         cfg = self.config
         obs, actions = batch["obs"], batch["actions"]
 
-        recon, mean, log_std = self.generator(obs, actions, batch["noise_vae"])
-        kl = -0.5 * (1 + 2 * log_std - mean.pow(2) - (2 * log_std).exp())
-        vae_loss_per_task = (recon - actions).pow(2).mean(dim=(1, 2)) + cfg.kl_weight * kl.mean(dim=(1, 2))
+        with self.autocast(obs.device):
+            recon, mean, log_std = self.generator(obs, actions, batch["noise_vae"])
+            kl = -0.5 * (1 + 2 * log_std - mean.pow(2) - (2 * log_std).exp())
+            vae_loss_per_task = (recon - actions).pow(2).mean(dim=(1, 2)) + cfg.kl_weight * kl.mean(dim=(1, 2))
         self.generator_opt.zero_grad(set_to_none=True)
         vae_loss_per_task.sum().backward()
         self.generator_opt.step()
 
-        with torch.no_grad():
+        with torch.no_grad(), self.autocast(obs.device):
             n, batch_size = cfg.target_candidates, obs.shape[1]
             next_obs = batch["next_obs"].repeat_interleave(n, dim=1)
             candidates = self.generator.decode(next_obs, batch["noise_next"])
@@ -193,15 +213,17 @@ class BCQ(nn.Module):
             soft_clipped = cfg.lmbda * q.min(0).values + (1 - cfg.lmbda) * q.max(0).values
             next_value = soft_clipped.view(self.k, batch_size, n).max(-1, keepdim=True).values
             target_q = batch["rewards"] + cfg.gamma * (1 - batch["terminations"]) * next_value
-        q_loss_per_task = (self.critic(obs, actions) - target_q).pow(2).mean(dim=(2, 3)).sum(0)
+        with self.autocast(obs.device):
+            q_loss_per_task = (self.critic(obs, actions) - target_q).pow(2).mean(dim=(2, 3)).sum(0)
         self.critic_opt.zero_grad(set_to_none=True)
         q_loss_per_task.sum().backward()
         self.critic_opt.step()
 
-        with torch.no_grad():
-            proposals = self.generator.decode(obs, batch["noise_actor"])
         self.critic.requires_grad_(False)  # xi's step needs dQ1/da only, not critic weight grads
-        perturbation_loss_per_task = -self.critic.q1(obs, self.perturb(obs, proposals)).mean(dim=(1, 2))
+        with self.autocast(obs.device):
+            with torch.no_grad():
+                proposals = self.generator.decode(obs, batch["noise_actor"])
+            perturbation_loss_per_task = -self.critic.q1(obs, self.perturb(obs, proposals)).mean(dim=(1, 2))
         self.perturbation_opt.zero_grad(set_to_none=True)
         perturbation_loss_per_task.sum().backward()
         self.perturbation_opt.step()
@@ -369,8 +391,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--out", default="bcq.safetensors", help="weights file to write")
     for f in fields(BCQConfig):
-        parser.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default),
-                            default=f.default, help=f.metadata["help"])
+        parser.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default), default=f.default,
+                            choices=PRECISIONS if f.name == "precision" else None, help=f.metadata["help"])
     args = parser.parse_args(argv)
     config = BCQConfig(**{f.name: getattr(args, f.name) for f in fields(BCQConfig)})
     batches = [load_batch(p) for p in args.buffers]

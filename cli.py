@@ -140,18 +140,21 @@ PRESETS: dict[str, dict[str, dict]] = {
 }
 
 
-def phase_settings(preset: str, family: str) -> dict:
-    """Every setting of every phase, as stored in a run's config.json."""
+def phase_settings(preset: str, family: str, precision: str = "fp32") -> dict:
+    """Every setting of every phase, as stored in a run's config.json. ``precision`` applies to the
+    SAC and BCQ updates (collect, extract, oracle); tiMe's distillation, a small share of a run,
+    stays float32."""
     p = PRESETS[preset][family]
+    sac_config = replace(sac.SACConfig(), precision=precision)
     if family == "point":  # the toy's phase 1 is Batch SAC per MDP (paper section 5.1)
         teacher = {"kind": "batch_sac", "updates": p["teacher_updates"],
-                   "sac": asdict(replace(sac.SACConfig(), **p["teacher"]))}
+                   "sac": asdict(replace(sac_config, **p["teacher"]))}
     else:
-        teacher = {"kind": "bcq", "bcq": asdict(replace(bcq.BCQConfig(), **p["teacher"]))}
+        teacher = {"kind": "bcq", "bcq": asdict(replace(bcq.BCQConfig(precision=precision), **p["teacher"]))}
     return {
-        "collect": asdict(replace(sac.SACConfig(), **p["collect"])),
+        "collect": asdict(replace(sac_config, **p["collect"])),
         "extract": {"teacher": teacher, "batch_sac": {
-            "updates": p["batch_sac_updates"], "sac": asdict(replace(sac.SACConfig(), **p["batch_sac"]))}},
+            "updates": p["batch_sac_updates"], "sac": asdict(replace(sac_config, **p["batch_sac"]))}},
         "distill": asdict(replace(tiMe.TiMeConfig(), **p["distill"])),
         "evaluate": {"episodes": p["episodes"]},
     }
@@ -225,11 +228,11 @@ def resolve_device(device: str) -> str:
 
 def announce(run: Path, config: dict) -> None:
     console.print(f"run folder: [bold]{escape(str(run))}[/]  ({config['mdps']} MDPs, preset {config['preset']}, "
-                  f"device {config['device']})")
+                  f"device {config['device']}, {config.get('precision', 'fp32')})")
 
 
 def prepare_run(family: str, mdps: int | None, preset: str, seed: int, device: str,
-                out: Path | None) -> tuple[Path, dict]:
+                out: Path | None, precision: str = "fp32") -> tuple[Path, dict]:
     """Validate the request and create (or reopen, for a resume) the run folder and its config."""
     if family not in envs.FAMILIES:
         raise BadInput(f"unknown family {family!r}; choose one of {', '.join(envs.FAMILIES)}")
@@ -242,20 +245,22 @@ def prepare_run(family: str, mdps: int | None, preset: str, seed: int, device: s
     if not 0 <= seed < 2**31:  # phases add offsets to the seed; numpy takes 0 .. 2**32 - 1
         raise BadInput(f"--seed must be in [0, 2**31), got {seed}")
     device = resolve_device(device)
+    if precision not in sac.PRECISIONS:
+        raise BadInput(f"unknown precision {precision!r}; choose one of {', '.join(sac.PRECISIONS)}")
     if out is None:
         stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
         out = Path("runs") / f"{family}-n{n}-s{seed}-{stamp}"
     config = {
         "bmrl_run": 1, "family": family, "env_id": fam.env_id, "parameter": fam.parameter,
         "mdps": n, "train_tasks": fam.train_tasks(n), "test_tasks": list(fam.test_tasks),
-        "preset": preset, "seed": seed, "device": device, "versions": versions(),
-        "phases": phase_settings(preset, family),
+        "preset": preset, "seed": seed, "precision": precision, "device": device, "versions": versions(),
+        "phases": phase_settings(preset, family, precision),
     }
     if out.exists() and not out.is_dir():
         raise BadInput(f"--out {out} exists and is not a folder")
     if out.is_dir() and any(out.iterdir()):
-        existing = read_run(out)
-        keys = ("family", "mdps", "preset", "seed")
+        existing = {"precision": "fp32", **read_run(out)}  # runs from before --precision are fp32
+        keys = ("family", "mdps", "preset", "seed", "precision")
         if any(existing.get(key) != config[key] for key in keys):
             held = ", ".join(f"{key}={existing.get(key)}" for key in keys)
             raise BadInput(f"--out {out} holds another run ({held}); choose another folder")
@@ -704,6 +709,10 @@ def families() -> None:
     console.print(table)
 
 
+PRECISION = typer.Option("fp32", help="fp32, or bf16: SAC and BCQ updates under bfloat16 autocast, "
+                         "critic outputs in fp32; 1.5-1.6x faster updates on CPUs with AMX (BENCHMARKS.md)")
+
+
 @app.command()
 def collect(
     family: str = typer.Argument(..., help="task family: point, hopper or halfcheetah"),
@@ -711,11 +720,12 @@ def collect(
     preset: str = typer.Option("default", help="budget preset: smoke, default or paper"),
     seed: int = typer.Option(0, help="random seed of every phase"),
     device: str = typer.Option("auto", help="auto, cpu or cuda"),
+    precision: str = PRECISION,
     out: Path = typer.Option(None, help="run folder (default: runs/<family>-n<N>-s<seed>-<time>)"),
 ) -> None:
     """Phase 0: train SAC online on each train MDP and keep its replay buffer as the data."""
     try:
-        run, config = prepare_run(family, mdps, preset, seed, device, out)
+        run, config = prepare_run(family, mdps, preset, seed, device, out, precision)
         with progress_display() as progress:
             collect_phase(run, config, progress)
     except BadInput as e:
@@ -815,6 +825,7 @@ def run(
     preset: str = typer.Option("default", help="budget preset: smoke, default or paper"),
     seed: int = typer.Option(0, help="random seed of every phase"),
     device: str = typer.Option("auto", help="auto, cpu or cuda"),
+    precision: str = PRECISION,
     out: Path = typer.Option(None, help="run folder (default: runs/<family>-n<N>-s<seed>-<time>); "
                                         "an unfinished run there is resumed"),
     oracle: bool = typer.Option(True, help="train the oracle (SAC from scratch on each test task) that "
@@ -822,7 +833,7 @@ def run(
 ) -> None:
     """The whole pipeline: collect -> extract -> distill -> oracle -> evaluate -> report."""
     try:
-        folder, config = prepare_run(family, mdps, preset, seed, device, out)
+        folder, config = prepare_run(family, mdps, preset, seed, device, out, precision)
         with progress_display() as progress:
             collect_phase(folder, config, progress)
             extract_phase(folder, config, progress)

@@ -39,6 +39,7 @@ from safetensors.torch import load_file, save_file
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 BUFFER_KEYS = ("obs", "actions", "rewards", "next_obs", "terminations", "truncations")
+PRECISIONS = ("fp32", "bf16")
 
 
 def _doc(default, help: str):
@@ -62,6 +63,11 @@ class SACConfig:
     target_entropy_scale: float = _doc(1.0, "target entropy is -scale * action dimension")
     eval_every: int = _doc(5_000, "env steps between deterministic evaluations (learning curve)")
     eval_episodes: int = _doc(1, "episodes per MDP at each evaluation")
+    precision: str = _doc("fp32", "fp32, or bf16: updates under bfloat16 autocast, critic outputs in fp32")
+
+    def __post_init__(self):
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
 
 
 # --------------------------------------------------------------------------- networks
@@ -70,23 +76,29 @@ class SACConfig:
 class VectorizedLinear(nn.Module):
     """K independent linear layers: [K, B, in] -> [K, B, out] with one batched matmul."""
 
-    def __init__(self, members: int, in_features: int, out_features: int):
+    def __init__(self, members: int, in_features: int, out_features: int, fp32: bool = False):
         super().__init__()
         self.weight = nn.Parameter(torch.empty(members, in_features, out_features))
         self.bias = nn.Parameter(torch.empty(members, 1, out_features))
         bound = 1.0 / math.sqrt(in_features)  # nn.Linear's default initialisation
         nn.init.uniform_(self.weight, -bound, bound)
         nn.init.uniform_(self.bias, -bound, bound)
+        self.fp32 = fp32
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.fp32 and x.dtype != torch.float32:  # bf16 hidden activations, an fp32 output
+            with torch.autocast(x.device.type, enabled=False):
+                return torch.baddbmm(self.bias, x.float(), self.weight)
         return torch.baddbmm(self.bias, x, self.weight)
 
 
-def vectorized_mlp(members: int, sizes: list[int]) -> nn.Sequential:
+def vectorized_mlp(members: int, sizes: list[int], fp32_output: bool = False) -> nn.Sequential:
+    """ReLU MLP of K members; ``fp32_output`` keeps its last layer in float32 under bf16 autocast."""
     layers: list[nn.Module] = []
     for i, (n_in, n_out) in enumerate(zip(sizes[:-1], sizes[1:])):
-        layers.append(VectorizedLinear(members, n_in, n_out))
-        if i < len(sizes) - 2:
+        last = i == len(sizes) - 2
+        layers.append(VectorizedLinear(members, n_in, n_out, fp32=fp32_output and last))
+        if not last:
             layers.append(nn.ReLU())
     return nn.Sequential(*layers)
 
@@ -97,7 +109,8 @@ class TwinCritic(nn.Module):
     def __init__(self, k: int, obs_dim: int, act_dim: int, hidden: int):
         super().__init__()
         self.k = k
-        self.net = vectorized_mlp(2 * k, [obs_dim + act_dim, hidden, hidden, 1])
+        # bf16's spacing at |Q| ~ 100 is 0.5, coarser than the TD errors and action gaps Q must resolve
+        self.net = vectorized_mlp(2 * k, [obs_dim + act_dim, hidden, hidden, 1], fp32_output=True)
 
     def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """[K, B, obs], [K, B, act] -> [2, K, B, 1]."""
@@ -146,29 +159,37 @@ class SAC(nn.Module):
         self.critic_target.requires_grad_(False)
         self.log_alpha = nn.Parameter(torch.zeros(k, 1, 1))
         self.target_entropy = -config.target_entropy_scale * act_dim
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=config.policy_lr)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=config.q_lr)
-        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=config.alpha_lr)
+        # fused: Adam in one kernel per optimizer, about 10% of a K = 29 update on a CPU (BENCHMARKS.md)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=config.policy_lr, fused=True)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=config.q_lr, fused=True)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=config.alpha_lr, fused=True)
+
+    def autocast(self, device: torch.device):
+        """bf16 precision: the forward passes' matmuls in bfloat16 (AMX on CPUs, tensor cores on
+        GPUs) while weights, gradients and Adam stay float32. Backward follows the forward's dtypes."""
+        return torch.autocast(device.type, torch.bfloat16, enabled=self.config.precision == "bf16")
 
     def update(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """One gradient step of every agent on its own minibatch; returns per-task losses [K]."""
         alpha = self.log_alpha.exp().detach()
-        with torch.no_grad():
+        with torch.no_grad(), self.autocast(alpha.device):
             next_actions, next_log_prob = self.actor.sample(batch["next_obs"], batch["noise_next"])
             next_q = self.critic_target(batch["next_obs"], next_actions).min(0).values
             soft_next_value = next_q - alpha * next_log_prob
             # Bootstrap through time-limit truncations: only a true termination ends the return.
             target_q = batch["rewards"] + self.config.gamma * (1 - batch["terminations"]) * soft_next_value
-        q = self.critic(batch["obs"], batch["actions"])
-        q_loss_per_task = (q - target_q).pow(2).mean(dim=(2, 3)).sum(0)
+        with self.autocast(alpha.device):
+            q = self.critic(batch["obs"], batch["actions"])
+            q_loss_per_task = (q - target_q).pow(2).mean(dim=(2, 3)).sum(0)
         self.critic_opt.zero_grad(set_to_none=True)
         q_loss_per_task.sum().backward()
         self.critic_opt.step()
 
-        actions, log_prob = self.actor.sample(batch["obs"], batch["noise_pi"])
         self.critic.requires_grad_(False)  # the actor step needs dQ/da only, not critic weight grads
-        q_pi = self.critic(batch["obs"], actions).min(0).values
-        actor_loss_per_task = (alpha * log_prob - q_pi).mean(dim=(1, 2))
+        with self.autocast(alpha.device):
+            actions, log_prob = self.actor.sample(batch["obs"], batch["noise_pi"])
+            q_pi = self.critic(batch["obs"], actions).min(0).values
+            actor_loss_per_task = (alpha * log_prob - q_pi).mean(dim=(1, 2))
         self.actor_opt.zero_grad(set_to_none=True)
         actor_loss_per_task.sum().backward()
         self.actor_opt.step()
@@ -432,8 +453,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--out", default="sac_out", help="folder for buffers, curve and weights")
     for f in fields(SACConfig):
-        parser.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default),
-                            default=f.default, help=f.metadata["help"])
+        parser.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default), default=f.default,
+                            choices=PRECISIONS if f.name == "precision" else None, help=f.metadata["help"])
     args = parser.parse_args(argv)
     config = SACConfig(**{f.name: getattr(args, f.name) for f in fields(SACConfig)})
     out = Path(args.out)

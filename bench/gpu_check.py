@@ -3,7 +3,8 @@
 1. Correctness: batched SAC and BCQ (K = 4, HalfCheetah sizes) start from the same weights on the
    CPU and on ``--device``, take 50 updates on the very same minibatches and noise (drawn on the CPU,
    then copied), and their weights are compared: close, not identical (different kernels).
-2. Throughput: ``bench/sac_throughput.py`` and ``bench/update_variants.py`` on ``--device``.
+2. Throughput: ``bench/sac_throughput.py`` (fp32, and bf16 at hidden 128) and ``bench/update_variants.py``
+   on ``--device``.
 3. End to end: ``bmrl run halfcheetah --mdps 4 --preset smoke`` on ``--device``.
 
 Run from the repo root on a GPU machine:  python bench/gpu_check.py --device cuda --out-dir $OUT
@@ -76,8 +77,11 @@ def main() -> None:
         teacher, args.device, lambda: sampler.sample(config.batch_size, config, teacher.generator.latent_dim))
     print(json.dumps(result, indent=2), flush=True)
     (args.out_dir / "gpu_correctness.json").write_text(json.dumps(result, indent=2) + "\n")
-    for script, name in (("sac_throughput.py", "sac_throughput"), ("update_variants.py", "update_variants")):
-        subprocess.run([sys.executable, str(ROOT / "bench" / script), "--device", args.device,
+    bf16 = ["--precision", "bf16", "--widths", "128"]
+    for script, name, extra in (("sac_throughput.py", "sac_throughput", []),
+                                ("sac_throughput.py", "sac_throughput_bf16", bf16),
+                                ("update_variants.py", "update_variants", [])):
+        subprocess.run([sys.executable, str(ROOT / "bench" / script), "--device", args.device, *extra,
                         "--out", str(args.out_dir / f"{name}_{args.device}.json")], check=True)
     subprocess.run(["bmrl", "run", "halfcheetah", "--mdps", "4", "--preset", "smoke", "--device", args.device,
                     "--out", str(args.out_dir / "smoke-run")], check=True)

@@ -6,8 +6,11 @@ reports agent-updates per second, i.e. K gradient steps per second of ``sac.SAC(
 separate ``sac.SAC(1, ...)`` models updated one after the other, each on its own minibatch. The
 minibatch sampling is timed with the update, as in ``sac.train_batch``. It also reports the GFLOP/s of
 a 2048x2048 float32 matmul and an estimate of the FLOPs of one update, to compare the two.
+``--precision bf16`` runs both sides with ``SACConfig(precision="bf16")``, the pipeline's
+``--precision bf16``.
 
-Run from the repo root:  python bench/sac_throughput.py [--device cpu|cuda] [--quick] [--out FILE]
+Run from the repo root:
+  python bench/sac_throughput.py [--device cpu|cuda] [--precision fp32|bf16] [--widths 128] [--quick] [--out FILE]
 """
 
 from __future__ import annotations
@@ -73,8 +76,8 @@ def matmul_gflops(device: str, min_time: float) -> float:
     return timed(lambda: a @ b, device, min_time, warmup=3) * 2 * 2048**3 / 1e9
 
 
-def bench_cell(device: str, hidden: int, k: int, min_time: float, warmup: int) -> dict:
-    config = sac.SACConfig(hidden=hidden, batch_size=BATCH)
+def bench_cell(device: str, hidden: int, k: int, min_time: float, warmup: int, precision: str) -> dict:
+    config = sac.SACConfig(hidden=hidden, batch_size=BATCH, precision=precision)
     low, high = -np.ones(ACT_DIM), np.ones(ACT_DIM)
     rng = np.random.default_rng(0)
     batches = [random_batch(rng) for _ in range(k)]
@@ -95,7 +98,8 @@ def bench_cell(device: str, hidden: int, k: int, min_time: float, warmup: int) -
     loop_time = min_time if k * hidden < 16 * 256 else min_time / 2
     loop = k * timed(loop_step, device, loop_time, max(1, warmup // 2))
     flops = update_flops(hidden)
-    return {"device": device, "hidden": hidden, "k": k, "batched_ups": batched, "loop_ups": loop,
+    return {"device": device, "precision": precision, "hidden": hidden, "k": k,
+            "batched_ups": batched, "loop_ups": loop,
             "speedup": batched / loop, "gflop_per_update": flops / 1e9,
             "batched_gflops": batched * flops / 1e9}
 
@@ -112,6 +116,8 @@ def machine() -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--precision", default="fp32", choices=sac.PRECISIONS)
+    parser.add_argument("--widths", type=int, nargs="+", default=list(WIDTHS), help="hidden sizes to time")
     parser.add_argument("--quick", action="store_true", help="short timings (about 0.3 s a cell)")
     parser.add_argument("--out", default=None, help="also write the results as JSON to this file")
     args = parser.parse_args()
@@ -126,16 +132,16 @@ def main() -> None:
     info["matmul_2048_gflops"] = matmul_gflops(args.device, min(min_time, 2.0))
     print(f"matmul 2048x2048 float32: {info['matmul_2048_gflops']:.1f} GFLOP/s", flush=True)
 
-    header = ("device", "hidden", "K", "batched agent-upd/s", "loop agent-upd/s", "speed-up",
+    header = ("device", "precision", "hidden", "K", "batched agent-upd/s", "loop agent-upd/s", "speed-up",
               "batched GFLOP/s (est.)")
     print("| " + " | ".join(header) + " |\n|" + "---|" * len(header), flush=True)
     rows = []
-    for hidden in WIDTHS:
+    for hidden in args.widths:
         for k in KS:
-            r = bench_cell(args.device, hidden, k, min_time, warmup)
+            r = bench_cell(args.device, hidden, k, min_time, warmup, args.precision)
             rows.append(r)
-            print(f"| {r['device']} | {hidden} | {k} | {r['batched_ups']:.0f} | {r['loop_ups']:.0f} | "
-                  f"{r['speedup']:.2f}x | {r['batched_gflops']:.1f} |", flush=True)
+            print(f"| {r['device']} | {args.precision} | {hidden} | {k} | {r['batched_ups']:.0f} | "
+                  f"{r['loop_ups']:.0f} | {r['speedup']:.2f}x | {r['batched_gflops']:.1f} |", flush=True)
     info["loadavg_1min_end"] = os.getloadavg()[0]
     print(f"load average (1 min): {info['loadavg_1min_start']:.2f} at start, "
           f"{info['loadavg_1min_end']:.2f} at end")

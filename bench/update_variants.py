@@ -1,15 +1,19 @@
-"""Candidate speed-ups of the batched SAC update, each timed against the plain update.
+"""Candidate speed-ups of the batched SAC and BCQ updates, each timed against the plain update.
 
-K = 29 agents at the halfcheetah default preset's size (hidden 128, minibatch 256, obs 17, act 6),
-on a random fixed buffer of 10k transitions per task; minibatch sampling is timed with the update.
+The halfcheetah default preset's sizes (obs 17, act 6; SAC hidden 128, minibatch 256; BCQ hidden
+128/128, VAE 128, minibatch 100) on a random fixed buffer of 10k transitions per task, with minibatch
+sampling timed along with the update. K = 29 is the teachers' and the collecting SAC's batch; K = 1 is
+the merged baselines'.
 
-- plain: ``sac.SAC.update`` as the pipeline runs it;
-- fused Adam: the actor's and critics' Adam with ``fused=True``;
-- bf16 autocast: the update under ``torch.autocast(device, torch.bfloat16)`` (numerics change);
-- torch.compile: ``torch.compile(agent.update)`` (default mode; its compile time is reported);
-- 1 thread: the plain update with ``torch.set_num_threads(1)``, for scale.
+- plain: the update as the pipeline runs it by default (``precision="fp32"``, fused Adam);
+- bf16: ``precision="bf16"``, what ``bmrl run --precision bf16`` runs: the forward passes under
+  bfloat16 autocast, the critics' output layers in float32;
+- bf16, every layer: bf16 with the critics' output layers in bf16 as well, Q-values rounded to
+  bf16 (SAC, K = 29 only: the price of keeping Q in fp32);
+- foreach Adam (the optimizer before fused Adam), ``torch.compile(agent.update)`` and 1 thread
+  (SAC, K = 29 only).
 
-Run from the repo root, on an idle machine:  python bench/update_variants.py [--device cpu|cuda]
+Run from the repo root, on an idle machine:  python bench/update_variants.py [--device cpu|cuda] [--out FILE]
 """
 
 from __future__ import annotations
@@ -19,15 +23,19 @@ import datetime
 import json
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import bcq  # noqa: E402
 import sac  # noqa: E402
 
-K, OBS_DIM, ACT_DIM, HIDDEN, BATCH, BUFFER_SIZE = 29, 17, 6, 128, 256, 10_000
+OBS_DIM, ACT_DIM, BUFFER_SIZE = 17, 6, 10_000
+SAC_CONFIG = sac.SACConfig(hidden=128, batch_size=256)
+BCQ_CONFIG = bcq.BCQConfig(hidden1=128, hidden2=128, vae_hidden=128, batch_size=100)
 
 
 def per_update_ms(step, device: str, calls: int = 60) -> float:
@@ -43,10 +51,31 @@ def per_update_ms(step, device: str, calls: int = 60) -> float:
     return 1000 * (time.perf_counter() - start) / calls
 
 
-def fresh_agent(device: str) -> sac.SAC:
+def random_batches(k: int) -> list[dict[str, np.ndarray]]:
+    rng = np.random.default_rng(0)
+    return [{"obs": rng.standard_normal((BUFFER_SIZE, OBS_DIM), dtype=np.float32),
+             "actions": rng.uniform(-1, 1, (BUFFER_SIZE, ACT_DIM)).astype(np.float32),
+             "rewards": rng.standard_normal(BUFFER_SIZE, dtype=np.float32),
+             "next_obs": rng.standard_normal((BUFFER_SIZE, OBS_DIM), dtype=np.float32),
+             "terminations": np.zeros(BUFFER_SIZE, np.float32),
+             "truncations": np.zeros(BUFFER_SIZE, np.float32)} for _ in range(k)]
+
+
+def sac_step(k: int, device: str, precision: str = "fp32"):
+    """A fresh K-task SAC and the function that samples and applies one update."""
     torch.manual_seed(0)
-    config = sac.SACConfig(hidden=HIDDEN, batch_size=BATCH)
-    return sac.SAC(K, OBS_DIM, ACT_DIM, -np.ones(ACT_DIM), np.ones(ACT_DIM), config).to(device)
+    config = replace(SAC_CONFIG, precision=precision)
+    agent = sac.SAC(k, OBS_DIM, ACT_DIM, -np.ones(ACT_DIM), np.ones(ACT_DIM), config).to(device)
+    buffer = sac.ReplayBuffer.from_batches(random_batches(k), device)
+    return agent, buffer, lambda: agent.update(buffer.sample(config.batch_size))
+
+
+def bcq_step(k: int, device: str, precision: str = "fp32"):
+    torch.manual_seed(0)
+    config = replace(BCQ_CONFIG, precision=precision)
+    agent = bcq.BCQ(k, OBS_DIM, ACT_DIM, 1.0, config).to(device)
+    sampler = bcq.BatchSampler(random_batches(k), device)
+    return lambda: agent.update(sampler.sample(config.batch_size, config, agent.generator.latent_dim))
 
 
 def main() -> None:
@@ -55,48 +84,38 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args()
     device = args.device
-    rng = np.random.default_rng(0)
-    batches = [{"obs": rng.standard_normal((BUFFER_SIZE, OBS_DIM), dtype=np.float32),
-                "actions": rng.uniform(-1, 1, (BUFFER_SIZE, ACT_DIM)).astype(np.float32),
-                "rewards": rng.standard_normal(BUFFER_SIZE, dtype=np.float32),
-                "next_obs": rng.standard_normal((BUFFER_SIZE, OBS_DIM), dtype=np.float32),
-                "terminations": np.zeros(BUFFER_SIZE, np.float32),
-                "truncations": np.zeros(BUFFER_SIZE, np.float32)} for _ in range(K)]
-    buffer = sac.ReplayBuffer.from_batches(batches, device)
     results = {}
+    for k in (29, 1):
+        for precision in sac.PRECISIONS:
+            results[f"SAC K={k} {precision}"] = per_update_ms(sac_step(k, device, precision)[2], device)
+            results[f"BCQ K={k} {precision}"] = per_update_ms(bcq_step(k, device, precision), device)
 
-    agent = fresh_agent(device)
-    results["plain"] = per_update_ms(lambda: agent.update(buffer.sample(BATCH)), device)
+    agent, _, step = sac_step(29, device, "bf16")
+    for layer in agent.modules():
+        if isinstance(layer, sac.VectorizedLinear):
+            layer.fp32 = False
+    results["SAC K=29 bf16, every layer"] = per_update_ms(step, device)
 
-    agent = fresh_agent(device)
-    agent.actor_opt = torch.optim.Adam(agent.actor.parameters(), lr=agent.config.policy_lr, fused=True)
-    agent.critic_opt = torch.optim.Adam(agent.critic.parameters(), lr=agent.config.q_lr, fused=True)
-    results["fused Adam"] = per_update_ms(lambda: agent.update(buffer.sample(BATCH)), device)
+    agent, buffer, _ = sac_step(29, device)
+    agent.actor_opt = torch.optim.Adam(agent.actor.parameters(), lr=agent.config.policy_lr, foreach=True)
+    agent.critic_opt = torch.optim.Adam(agent.critic.parameters(), lr=agent.config.q_lr, foreach=True)
+    results["SAC K=29 foreach Adam"] = per_update_ms(lambda: agent.update(buffer.sample(256)), device)
 
-    agent = fresh_agent(device)
-
-    def autocast_step():
-        with torch.autocast(device, dtype=torch.bfloat16):
-            agent.update(buffer.sample(BATCH))
-    results["bf16 autocast"] = per_update_ms(autocast_step, device)
-
-    agent = fresh_agent(device)
+    agent, buffer, _ = sac_step(29, device)
     compiled = torch.compile(agent.update)
     start = time.perf_counter()
-    compiled(buffer.sample(BATCH))
-    results["torch.compile: compile s"] = time.perf_counter() - start
-    results["torch.compile"] = per_update_ms(lambda: compiled(buffer.sample(BATCH)), device)
+    compiled(buffer.sample(256))
+    results["SAC K=29 torch.compile: compile s"] = time.perf_counter() - start
+    results["SAC K=29 torch.compile"] = per_update_ms(lambda: compiled(buffer.sample(256)), device)
 
     if device == "cpu":
         threads = torch.get_num_threads()
         torch.set_num_threads(1)
-        agent = fresh_agent(device)
-        results["1 thread"] = per_update_ms(lambda: agent.update(buffer.sample(BATCH)), device)
+        results["SAC K=29 1 thread"] = per_update_ms(sac_step(29, device)[2], device)
         torch.set_num_threads(threads)
 
     out = {"date": datetime.datetime.now().isoformat(timespec="minutes"), "device": device,
-           "torch": torch.__version__, "threads": torch.get_num_threads(), "k": K, "hidden": HIDDEN,
-           "batch": BATCH, "ms_per_update": results}
+           "torch": torch.__version__, "threads": torch.get_num_threads(), "ms_per_update": results}
     print(json.dumps(out, indent=2))
     if args.out:
         args.out.write_text(json.dumps(out, indent=2) + "\n")

@@ -46,6 +46,31 @@ def test_agent_k_of_the_batched_model_updates_like_a_lone_agent():
             torch.testing.assert_close(lone.state_dict()[name], value, rtol=1e-5, atol=1e-6, msg=name)
 
 
+def test_bf16_updates_stay_close_to_fp32_with_the_critics_output_in_fp32():
+    torch.manual_seed(0)
+    config = replace(bcq.BCQConfig(), hidden1=64, hidden2=64, vae_hidden=64, batch_size=64)
+    k, obs_dim, act_dim = 3, 5, 2
+    plain = bcq.BCQ(k, obs_dim, act_dim, 1.0, config)
+    fast = bcq.BCQ(k, obs_dim, act_dim, 1.0, replace(config, precision="bf16"))
+    fast.load_state_dict(plain.state_dict())
+    start = {name: value.clone() for name, value in plain.state_dict().items()}
+    sampler = bcq.BatchSampler(random_batches(k, 500, obs_dim, act_dim))
+    batch = sampler.sample(8, config, plain.generator.latent_dim)
+    with fast.autocast(batch["obs"].device):  # Q and Q1 stay fp32, the generator's output is bf16
+        assert fast.critic(batch["obs"], batch["actions"]).dtype == torch.float32
+        assert fast.critic.q1(batch["obs"], batch["actions"]).dtype == torch.float32
+        assert fast.generator.decoder(torch.zeros(k, 8, obs_dim + 2 * act_dim)).dtype == torch.bfloat16
+    for _ in range(10):
+        batch = sampler.sample(config.batch_size, config, plain.generator.latent_dim)
+        plain_losses, fast_losses = plain.update(batch), fast.update(batch)
+        torch.testing.assert_close(fast_losses["q_loss"], plain_losses["q_loss"], rtol=0.03, atol=0)
+    for name, value in plain.state_dict().items():
+        moved = (value - start[name]).norm()
+        if moved > 0:  # each weight matrix lands within a fraction of how far it moved
+            assert (fast.state_dict()[name] - value).norm() < 0.25 * moved, name
+    assert not torch.equal(fast.state_dict()["critic.net.0.weight"], plain.state_dict()["critic.net.0.weight"])
+
+
 def test_actions_stay_within_a_perturbation_of_the_generator_and_the_bounds():
     config = replace(bcq.BCQConfig(), hidden1=16, hidden2=16, vae_hidden=16)
     agent = bcq.BCQ(2, 3, 2, 0.5, config)

@@ -39,6 +39,7 @@ def point_run(tmp_path_factory):
 def test_collect_writes_a_complete_run_folder(point_run):
     config = json.loads((point_run / "config.json").read_text())
     assert config["seed"] == 3 and config["mdps"] == 3 and config["device"] == "cpu"
+    assert config["precision"] == "fp32" and config["phases"]["collect"]["precision"] == "fp32"
     assert set(config["versions"]) == {"python", "torch", "gymnasium", "mujoco", "numpy"}
     assert config["phases"]["collect"]["total_steps"] == 600
     for k, task in enumerate([0.0, np.pi / 2, np.pi]):
@@ -75,6 +76,7 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, point_run):
     assert_bad_input(invoke("collect", "point", "--mdps", "0"), "--mdps must be at least 1")
     assert_bad_input(invoke("collect", "point", "--preset", "huge"), "unknown preset")
     assert_bad_input(invoke("collect", "point", "--seed", "-1"), "--seed must be in")
+    assert_bad_input(invoke("collect", "point", "--precision", "fp16"), "unknown precision")
     # a folder that holds something else is left alone
     other = tmp_path / "other"
     other.mkdir()
@@ -84,6 +86,9 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, point_run):
     # a run of another family is not overwritten
     before = (point_run / "config.json").read_text()
     assert_bad_input(invoke("collect", "hopper", "--out", point_run), "holds another run")
+    # nor resumed at another precision: its phases would mix fp32 and bf16 updates
+    assert_bad_input(invoke("collect", "point", "--preset", "smoke", "--seed", "3", "--precision", "bf16",
+                            "--out", point_run), "precision=fp32")
     assert (point_run / "config.json").read_text() == before
     # a folder that cannot be created
     assert_bad_input(invoke("collect", "point", "--out", other / "notes.txt" / "run"), "cannot write")

@@ -58,6 +58,30 @@ def test_agent_k_of_the_batched_model_updates_like_a_lone_agent():
                               task_slice(batched, 1)["actor.net.0.weight"])
 
 
+def test_bf16_updates_stay_close_to_fp32_with_the_critics_output_in_fp32():
+    torch.manual_seed(0)
+    config = replace(sac.SACConfig(), hidden=64, batch_size=64)
+    k, obs_dim, act_dim = 3, 5, 2
+    plain = sac.SAC(k, obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim), config)
+    fast = sac.SAC(k, obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim), replace(config, precision="bf16"))
+    fast.load_state_dict(plain.state_dict())
+    start = {name: value.clone() for name, value in plain.state_dict().items()}
+    buffer = random_buffer(k, 500, obs_dim, act_dim)
+    obs = buffer.sample(8)["obs"]
+    with fast.autocast(obs.device):  # autocast is on: the actor's output is bf16, Q stays fp32
+        assert fast.actor(obs)[0].dtype == torch.bfloat16
+        assert fast.critic(obs, torch.zeros(k, 8, act_dim)).dtype == torch.float32
+    for _ in range(10):
+        batch = buffer.sample(config.batch_size)
+        plain_losses, fast_losses = plain.update(batch), fast.update(batch)
+        torch.testing.assert_close(fast_losses["q_loss"], plain_losses["q_loss"], rtol=0.03, atol=0)
+    for name, value in plain.state_dict().items():
+        moved = (value - start[name]).norm()
+        if moved > 0:  # each weight matrix lands within a fraction of how far it moved
+            assert (fast.state_dict()[name] - value).norm() < 0.25 * moved, name
+    assert not torch.equal(fast.state_dict()["critic.net.0.weight"], plain.state_dict()["critic.net.0.weight"])
+
+
 def test_terminations_stop_bootstrapping_and_truncations_do_not():
     config = replace(sac.SACConfig(), hidden=16, batch_size=8, gamma=0.5)
     agent = sac.SAC(1, 2, 1, -np.ones(1), np.ones(1), config)
