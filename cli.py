@@ -709,8 +709,8 @@ def families() -> None:
     console.print(table)
 
 
-PRECISION = typer.Option("fp32", help="fp32, or bf16: SAC and BCQ updates under bfloat16 autocast, "
-                         "critic outputs in fp32; 1.5-1.6x faster updates on CPUs with AMX (BENCHMARKS.md)")
+PRECISION = typer.Option("fp32", help="fp32, or bf16: SAC and BCQ updates under bfloat16 autocast, critic "
+                         "outputs in fp32; about 1.65x faster K = 29 updates on a CPU with AMX (BENCHMARKS.md)")
 
 
 @app.command()

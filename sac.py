@@ -159,7 +159,7 @@ class SAC(nn.Module):
         self.critic_target.requires_grad_(False)
         self.log_alpha = nn.Parameter(torch.zeros(k, 1, 1))
         self.target_entropy = -config.target_entropy_scale * act_dim
-        # fused: Adam in one kernel per optimizer, about 10% of a K = 29 update on a CPU (BENCHMARKS.md)
+        # fused: Adam in one kernel per optimizer, 4% (K = 29) to 11% (K = 1) off a SAC update on a CPU
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=config.policy_lr, fused=True)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=config.q_lr, fused=True)
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=config.alpha_lr, fused=True)

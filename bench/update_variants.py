@@ -10,8 +10,8 @@ the merged baselines'.
   bfloat16 autocast, the critics' output layers in float32;
 - bf16, every layer: bf16 with the critics' output layers in bf16 as well, Q-values rounded to
   bf16 (SAC, K = 29 only: the price of keeping Q in fp32);
-- foreach Adam (the optimizer before fused Adam), ``torch.compile(agent.update)`` and 1 thread
-  (SAC, K = 29 only).
+- fused against foreach Adam (the optimizer before fused Adam), SAC at K = 29 and K = 1, alternated;
+- ``torch.compile(agent.update)`` and 1 thread (SAC, K = 29 only).
 
 Run from the repo root, on an idle machine:  python bench/update_variants.py [--device cpu|cuda] [--out FILE]
 """
@@ -96,10 +96,20 @@ def main() -> None:
             layer.fp32 = False
     results["SAC K=29 bf16, every layer"] = per_update_ms(step, device)
 
-    agent, buffer, _ = sac_step(29, device)
-    agent.actor_opt = torch.optim.Adam(agent.actor.parameters(), lr=agent.config.policy_lr, foreach=True)
-    agent.critic_opt = torch.optim.Adam(agent.critic.parameters(), lr=agent.config.q_lr, foreach=True)
-    results["SAC K=29 foreach Adam"] = per_update_ms(lambda: agent.update(buffer.sample(256)), device)
+    for k in (29, 1):  # a 5-10% difference: alternate the two, 4 rounds each, and take medians
+        rounds = {"fused": [], "foreach": []}
+        for _ in range(4):
+            for adam in rounds:
+                agent, _, step = sac_step(k, device)
+                if adam == "foreach":
+                    agent.actor_opt = torch.optim.Adam(agent.actor.parameters(), lr=agent.config.policy_lr,
+                                                       foreach=True)
+                    agent.critic_opt = torch.optim.Adam(agent.critic.parameters(), lr=agent.config.q_lr,
+                                                        foreach=True)
+                    agent.alpha_opt = torch.optim.Adam([agent.log_alpha], lr=agent.config.alpha_lr, foreach=True)
+                rounds[adam].append(per_update_ms(step, device, calls=60 if k > 1 else 400))
+        for adam, times in rounds.items():
+            results[f"SAC K={k} {adam} Adam, median of 4 alternating"] = float(np.median(times))
 
     agent, buffer, _ = sac_step(29, device)
     compiled = torch.compile(agent.update)
