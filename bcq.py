@@ -13,6 +13,10 @@ As in sac.py, every weight has a leading task dimension K, each task's loss is i
 the total loss is their sum, so agent k of the batched model learns exactly as a lone BCQ would on
 MDP k's batch. All noise of an update is drawn with the minibatch.
 
+``precision="bf16"`` runs each update's forward passes under bfloat16 autocast, weights and Adam in
+float32 and the critics' outputs kept in float32: about 1.65x faster at K = 29 on a CPU with AMX, a
+slower at K = 1 (0.73-0.83x). The default is float32.
+
 This file imports nothing from its project: ``python bcq.py --help`` works wherever it is copied.
 """
 
