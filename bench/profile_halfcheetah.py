@@ -74,13 +74,14 @@ def wall_per_call(step, calls: int) -> float:
     return (time.perf_counter() - start) / calls
 
 
-def random_batches(rng) -> list[dict[str, np.ndarray]]:
+def random_batches(rng: np.random.Generator, k: int = K) -> list[dict[str, np.ndarray]]:
+    """K batches of random transitions of HalfCheetah's sizes (bench/update_variants.py uses it too)."""
     return [{"obs": rng.standard_normal((BUFFER_SIZE, OBS_DIM), dtype=np.float32),
              "actions": rng.uniform(-1, 1, (BUFFER_SIZE, ACT_DIM)).astype(np.float32),
              "rewards": rng.standard_normal(BUFFER_SIZE, dtype=np.float32),
              "next_obs": rng.standard_normal((BUFFER_SIZE, OBS_DIM), dtype=np.float32),
              "terminations": np.zeros(BUFFER_SIZE, np.float32),
-             "truncations": np.zeros(BUFFER_SIZE, np.float32)} for _ in range(K)]
+             "truncations": np.zeros(BUFFER_SIZE, np.float32)} for _ in range(k)]
 
 
 def main() -> None:

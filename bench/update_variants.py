@@ -30,10 +30,11 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from profile_halfcheetah import ACT_DIM, OBS_DIM, random_batches  # noqa: E402
+
 import bcq  # noqa: E402
 import sac  # noqa: E402
 
-OBS_DIM, ACT_DIM, BUFFER_SIZE = 17, 6, 10_000
 SAC_CONFIG = sac.SACConfig(hidden=128, batch_size=256)
 BCQ_CONFIG = bcq.BCQConfig(hidden1=128, hidden2=128, vae_hidden=128, batch_size=100)
 
@@ -51,22 +52,12 @@ def per_update_ms(step, device: str, calls: int = 60) -> float:
     return 1000 * (time.perf_counter() - start) / calls
 
 
-def random_batches(k: int) -> list[dict[str, np.ndarray]]:
-    rng = np.random.default_rng(0)
-    return [{"obs": rng.standard_normal((BUFFER_SIZE, OBS_DIM), dtype=np.float32),
-             "actions": rng.uniform(-1, 1, (BUFFER_SIZE, ACT_DIM)).astype(np.float32),
-             "rewards": rng.standard_normal(BUFFER_SIZE, dtype=np.float32),
-             "next_obs": rng.standard_normal((BUFFER_SIZE, OBS_DIM), dtype=np.float32),
-             "terminations": np.zeros(BUFFER_SIZE, np.float32),
-             "truncations": np.zeros(BUFFER_SIZE, np.float32)} for _ in range(k)]
-
-
 def sac_step(k: int, device: str, precision: str = "fp32"):
     """A fresh K-task SAC and the function that samples and applies one update."""
     torch.manual_seed(0)
     config = replace(SAC_CONFIG, precision=precision)
     agent = sac.SAC(k, OBS_DIM, ACT_DIM, -np.ones(ACT_DIM), np.ones(ACT_DIM), config).to(device)
-    buffer = sac.ReplayBuffer.from_batches(random_batches(k), device)
+    buffer = sac.ReplayBuffer.from_batches(random_batches(np.random.default_rng(0), k), device)
     return agent, buffer, lambda: agent.update(buffer.sample(config.batch_size))
 
 
@@ -74,7 +65,7 @@ def bcq_step(k: int, device: str, precision: str = "fp32"):
     torch.manual_seed(0)
     config = replace(BCQ_CONFIG, precision=precision)
     agent = bcq.BCQ(k, OBS_DIM, ACT_DIM, 1.0, config).to(device)
-    sampler = bcq.BatchSampler(random_batches(k), device)
+    sampler = bcq.BatchSampler(random_batches(np.random.default_rng(0), k), device)
     return lambda: agent.update(sampler.sample(config.batch_size, config, agent.generator.latent_dim))
 
 

@@ -1,6 +1,7 @@
 """Data makers shared by the test files."""
 
 import numpy as np
+import torch
 
 import envs
 
@@ -30,3 +31,13 @@ def random_walks(goal_angle, episodes, seed):
                 rows[key].append(value)
             obs = next_obs
     return {key: np.asarray(value, dtype=np.float32) for key, value in rows.items()}
+
+
+def assert_close_to_plain(fast: torch.nn.Module, plain: torch.nn.Module, start: dict[str, torch.Tensor]) -> None:
+    """After the same updates from the same ``start`` weights, each weight of ``fast`` lands within a
+    quarter of how far ``plain``'s moved, yet the two are not identical (``fast`` did run differently)."""
+    for name, value in plain.state_dict().items():
+        moved = (value - start[name]).norm()
+        if moved > 0:
+            assert (fast.state_dict()[name] - value).norm() < 0.25 * moved, name
+    assert not torch.equal(fast.state_dict()["critic.net.0.weight"], plain.state_dict()["critic.net.0.weight"])

@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from helpers import random_batches, random_walks
+from helpers import assert_close_to_plain, random_batches, random_walks
 
 import bcq
 import envs
@@ -64,11 +64,7 @@ def test_bf16_updates_stay_close_to_fp32_with_the_critics_output_in_fp32():
         batch = sampler.sample(config.batch_size, config, plain.generator.latent_dim)
         plain_losses, fast_losses = plain.update(batch), fast.update(batch)
         torch.testing.assert_close(fast_losses["q_loss"], plain_losses["q_loss"], rtol=0.03, atol=0)
-    for name, value in plain.state_dict().items():
-        moved = (value - start[name]).norm()
-        if moved > 0:  # each weight matrix lands within a fraction of how far it moved
-            assert (fast.state_dict()[name] - value).norm() < 0.25 * moved, name
-    assert not torch.equal(fast.state_dict()["critic.net.0.weight"], plain.state_dict()["critic.net.0.weight"])
+    assert_close_to_plain(fast, plain, start)
 
 
 def test_actions_stay_within_a_perturbation_of_the_generator_and_the_bounds():
