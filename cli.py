@@ -481,7 +481,7 @@ def extract_phase(run: Path, config: dict, progress: Progress) -> None:
     rows = ["updates,task,value_estimate,discounted_return,return"]
 
     def value_check(updates: int, agent: sac.SAC) -> None:
-        result = tiMe.run_episodes(tiMe.FixedPolicy(lambda o: agent.act(o, deterministic=True)),
+        result = tiMe.run_episodes(tiMe.MemorylessPolicy(lambda o: agent.act(o, deterministic=True)),
                                    config["env_id"], env_kwargs, 1, seed + 30_000, agent.config.gamma)
         first_states = np.stack([t[0] for t in result["trajectories"]])
         for task, value, disc, ret in zip(config["train_tasks"], agent.value(first_states),
@@ -623,20 +623,20 @@ def evaluation_methods(run: Path, config: dict, tasks: list[float], seed: int) -
     rng = np.random.default_rng(seed)
     methods = {
         "tiMe": (EmbeddingLog(tiMe.ZeroShotAgent(model, len(tasks), seed)), tasks),
-        "teacher": (tiMe.FixedPolicy(lambda o: teachers.act(o, seen_rows)), seen),
-        "batch_sac": (tiMe.FixedPolicy(lambda o: batch_sac_agent.act(o, deterministic=True)), tasks),
+        "teacher": (tiMe.MemorylessPolicy(lambda o: teachers.act(o, seen_rows)), seen),
+        "batch_sac": (tiMe.MemorylessPolicy(lambda o: batch_sac_agent.act(o, deterministic=True)), tasks),
     }
     if config["phases"]["extract"]["teacher"]["kind"] == "bcq":
         bcq_merged = load_checked(run, config, "merged BCQ baseline", run / "baselines" / "bcq_merged.safetensors",
                                   bcq.load_agent, 1)
-        methods["bcq_merged"] = (tiMe.FixedPolicy(bcq_merged.act), tasks)
+        methods["bcq_merged"] = (tiMe.MemorylessPolicy(bcq_merged.act), tasks)
     if "oracle" in phases_done(run):
         oracle = load_checked(run, config, "oracle", run / "oracle" / "oracle.safetensors",
                               tiMe.load_teachers, len(config["test_tasks"]))
         tested = [t for t in tasks if any(np.isclose(t, config["test_tasks"]))]
         tested_rows = rows_of(tested, config["test_tasks"])
-        methods["oracle"] = (tiMe.FixedPolicy(lambda o: oracle.act(o, tested_rows)), tested)
-    methods["random"] = (tiMe.FixedPolicy(lambda o: rng.uniform(-max_action, max_action, (len(o), act_dim))),
+        methods["oracle"] = (tiMe.MemorylessPolicy(lambda o: oracle.act(o, tested_rows)), tested)
+    methods["random"] = (tiMe.MemorylessPolicy(lambda o: rng.uniform(-max_action, max_action, (len(o), act_dim))),
                          tasks)
     return methods, batch_sac_agent
 

@@ -19,6 +19,12 @@ teachers (the toy) it is random shooting: the argmax of Q_S over uniformly rando
 Minibatches are stratified: ``batch_per_task`` transitions from every train MDP, so each batched
 teacher evaluates its own slice in one call. That is Algorithm 1's "pick an MDP j at random" with
 the MDPs drawn evenly.
+
+A result is only as good as what the distillation keeps of its teachers, so this file also measures
+it: ``fidelity`` on transitions held out of training (does Q_S rank G_j's candidates as Q_j does,
+is G_S conditioned on the MDP, does the embedding carry the task), and ``PartSwapAgent`` acts with
+tiMe's parts swapped for the teachers' one at a time, so that rollouts tell which part loses the
+return.
 """
 
 from __future__ import annotations
@@ -69,11 +75,24 @@ class TiMeConfig:
     perturbation_layers: int = _doc(3, "hidden layers of the super perturbation xi_S (BCQ teachers)")
     perturbation_width: int = _doc(256, "width of xi_S's hidden layers")
     rescale_losses: bool = _doc(True, "scale every loss term to the super-Q loss's magnitude")
+    ranking_loss: bool = _doc(False, "also fit Q_S's differences between candidate actions at each state "
+                                     "to Q_j's (not in the paper: acting ranks candidates whose Q_j differ by "
+                                     "a fraction of Q_S's error at the data's actions)")
     empty_context_fraction: float = _doc(0.0, "share of samples trained with an empty context (the zero "
                                               "embedding that starts every test episode)")
     shooting_candidates: int = _doc(100, "random actions per step when acting by random shooting")
     act_candidates: int = _doc(10, "G_S proposals per step when acting BCQ's way")
     phi: float = _doc(0.05, "largest perturbation of xi_S, as a fraction of the action range")
+    holdout_fraction: float = _doc(0.02, "share of each MDP's transitions kept out of training, on which "
+                                         "the fidelity to the teachers is measured")
+    precision: str = _doc("fp32", "fp32, or bf16: the heads' hidden layers under bfloat16 autocast, their "
+                                  "output layers and Adam in float32")
+
+    def __post_init__(self):
+        if self.precision not in sac.PRECISIONS:
+            raise ValueError(f"precision must be one of {', '.join(sac.PRECISIONS)}, got {self.precision!r}")
+        if not 0 <= self.holdout_fraction < 1:
+            raise ValueError(f"holdout_fraction must be in [0, 1), got {self.holdout_fraction}")
 
 
 def mlp(n_in: int, width: int, layers: int, n_out: int) -> nn.Sequential:
@@ -84,6 +103,16 @@ def mlp(n_in: int, width: int, layers: int, n_out: int) -> nn.Sequential:
         if i < len(sizes) - 2:
             modules.append(nn.ReLU())
     return nn.Sequential(*modules)
+
+
+def head(net: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+    """An MLP whose output layer runs in float32 under bf16 autocast: Q_S's standardised values are
+    O(1) and the gaps between candidate actions that acting ranks are O(0.01), finer than bf16's
+    spacing of 0.008 near 1."""
+    for layer in net[:-1]:
+        x = layer(x)
+    with torch.autocast(x.device.type, enabled=False):
+        return net[-1](x.float())
 
 
 class ContextEncoder(nn.Module):
@@ -97,11 +126,18 @@ class ContextEncoder(nn.Module):
     def forward(self, context: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         """[N, C, transition] (+ mask [N, C], 1 for real entries) -> [N, embedding]; an empty
         context (all mask zero) gives the zero embedding."""
-        features = self.net(context)
+        features = head(self.net, context)
         if mask is None:
             return features.mean(1)
         mask = mask.unsqueeze(-1)
         return (features * mask).sum(1) / mask.sum(1).clamp(min=1)
+
+
+def transition_layout(obs_dim: int, act_dim: int) -> dict[str, slice]:
+    """Where s, a, r and s' sit in a transition vector (s, a, r, s')."""
+    return {"obs": slice(0, obs_dim), "actions": slice(obs_dim, obs_dim + act_dim),
+            "rewards": slice(obs_dim + act_dim, obs_dim + act_dim + 1),
+            "next_obs": slice(obs_dim + act_dim + 1, 2 * obs_dim + act_dim + 1)}
 
 
 class TiMe(nn.Module):
@@ -117,7 +153,8 @@ class TiMe(nn.Module):
         c = config
         self.obs_dim, self.act_dim, self.max_action, self.config = obs_dim, act_dim, float(max_action), c
         self.bcq_heads, self.latent_dim = bcq_heads, latent_dim
-        self.transition_dim = 2 * obs_dim + act_dim + 1  # (s, a, r, s')
+        self.layout = transition_layout(obs_dim, act_dim)
+        self.transition_dim = 2 * obs_dim + act_dim + 1
         m = c.embedding_dim
         self.register_buffer("transition_mean", torch.zeros(self.transition_dim))
         self.register_buffer("transition_std", torch.ones(self.transition_dim))
@@ -126,7 +163,7 @@ class TiMe(nn.Module):
         self.context_encoder = ContextEncoder(self.transition_dim, c)
         self.state_action_encoder = mlp(obs_dim + act_dim, c.state_action_width, c.state_action_layers,
                                         c.state_action_dim)
-        self.model = mlp(c.state_action_dim + m, c.model_width, c.model_layers, obs_dim + 1)
+        self.predictor = mlp(c.state_action_dim + m, c.model_width, c.model_layers, obs_dim + 1)
         self.super_q = mlp(obs_dim + act_dim + m, c.q_width, c.q_layers, 1)
         if bcq_heads:
             self.super_generator = mlp(obs_dim + latent_dim + m, c.generator_width, c.generator_layers,
@@ -140,40 +177,50 @@ class TiMe(nn.Module):
         self.q_mean.copy_(teacher_q.mean())
         self.q_std.copy_(teacher_q.std().clamp(min=1e-3))
 
+    def standardize(self, x: torch.Tensor, part: str) -> torch.Tensor:
+        """One part of the (s, a, r, s') layout in the train data's standard units."""
+        where = self.layout[part]
+        return (x - self.transition_mean[where]) / self.transition_std[where]
+
     def normalize_obs(self, obs: torch.Tensor) -> torch.Tensor:
-        return (obs - self.transition_mean[: self.obs_dim]) / self.transition_std[: self.obs_dim]
+        return self.standardize(obs, "obs")
 
     def embed(self, context: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         """M = f(context): [N, C, transition] (+ mask [N, C]) -> [N, embedding]."""
         return self.context_encoder((context - self.transition_mean) / self.transition_std, mask)
 
     def q_normalized(self, obs, actions, embedding):
-        return self.super_q(torch.cat([self.normalize_obs(obs), actions, embedding], -1))
+        return head(self.super_q, torch.cat([self.normalize_obs(obs), actions, embedding], -1))
 
     def q(self, obs, actions, embedding):
         return self.q_mean + self.q_std * self.q_normalized(obs, actions, embedding)
 
     def generate(self, obs, z, embedding):
         x = torch.cat([self.normalize_obs(obs), z, embedding], -1)
-        return self.max_action * torch.tanh(self.super_generator(x))
+        return self.max_action * torch.tanh(head(self.super_generator, x))
 
     def perturbation(self, obs, actions, embedding):
         limit = self.config.phi * self.max_action
         x = torch.cat([self.normalize_obs(obs), actions, embedding], -1)
-        return limit * torch.tanh(self.super_perturbation(x))
+        return limit * torch.tanh(head(self.super_perturbation, x))
 
     def predict_normalized(self, obs, actions, embedding):
         """P(E(s, a), M) -> standardised (s', r)."""
         features = self.state_action_encoder(torch.cat([self.normalize_obs(obs), actions], -1))
-        out = self.model(torch.cat([features, embedding], -1))
+        out = head(self.predictor, torch.cat([features, embedding], -1))
         return out[..., :-1], out[..., -1:]
+
+    def autocast(self):
+        return torch.autocast(self.transition_mean.device.type, torch.bfloat16,
+                              enabled=self.config.precision == "bf16")
 
 
 # --------------------------------------------------------------------------- teachers
 
 
 class Teachers:
-    """The K phase-1 agents behind one interface: BCQ (Q1, G, xi) or Batch SAC (min of twin Q)."""
+    """The K phase-1 agents behind one interface: BCQ (Q1, G, xi) or Batch SAC (min of twin Q).
+    Every call takes [K, B, ...] inputs, row k for teacher k."""
 
     def __init__(self, agent: bcq.BCQ | sac.SAC):
         self.agent = agent
@@ -216,15 +263,42 @@ def load_teachers(path: str | Path, device: str = "cpu") -> Teachers:
 # --------------------------------------------------------------------------- training
 
 
-class ContextSampler:
-    """The K train batches on the device; draws transitions with a context from the same MDP."""
+def split_holdout(batches: list[dict[str, np.ndarray]], fraction: float, seed: int
+                  ) -> tuple[list[dict[str, np.ndarray]], list[dict[str, np.ndarray]]]:
+    """Each MDP's batch cut at random into the transitions the distillation learns from and a
+    held-out share (at least one transition when ``fraction`` > 0, and never the last two) on which
+    its fidelity to the teachers is measured."""
+    rng = np.random.default_rng(seed)
+    train, held_out = [], []
+    for batch in batches:
+        n = len(batch["rewards"])
+        held = min(max(1, round(fraction * n)), n - 2) if fraction > 0 else 0
+        order = rng.permutation(n)
+        for out, rows in ((train, order[held:]), (held_out, order[:held])):
+            out.append({key: value[np.sort(rows)] for key, value in batch.items()})
+    return train, held_out
 
-    def __init__(self, batches: list[dict[str, np.ndarray]], device="cpu"):
-        self.buffers = bcq.BatchSampler(batches, device)
-        self.k, self.device = self.buffers.k, device
-        self.sizes = self.buffers.sizes
-        data = self.buffers.data
+
+class ContextSampler:
+    """The K train batches on the device; draws transitions with a context from the same MDP.
+
+    Given the teachers, it also holds Q_j at every transition's own (s, a): that target never
+    changes during the distillation, so it is computed once instead of at every minibatch."""
+
+    def __init__(self, batches: list[dict[str, np.ndarray]], device="cpu", teachers: Teachers | None = None):
+        buffers = bcq.BatchSampler(batches, device)
+        self.k, self.device, self.sizes = buffers.k, device, buffers.sizes
+        data = buffers.data
+        self.obs_dim, self.act_dim = data["obs"].shape[-1], data["actions"].shape[-1]
+        self.layout = transition_layout(self.obs_dim, self.act_dim)
         self.transitions = torch.cat([data["obs"], data["actions"], data["rewards"], data["next_obs"]], -1)
+        self.teacher_q = None if teachers is None else self.teacher_values(teachers)
+
+    @torch.no_grad()
+    def teacher_values(self, teachers: Teachers, chunk: int = 8192) -> torch.Tensor:
+        obs, actions = self.transitions[..., self.layout["obs"]], self.transitions[..., self.layout["actions"]]
+        return torch.cat([teachers.q(obs[:, i:i + chunk], actions[:, i:i + chunk])
+                          for i in range(0, obs.shape[1], chunk)], 1)
 
     def sample(self, batch_per_task: int, context_size: int) -> dict[str, torch.Tensor]:
         k, b, c = self.k, batch_per_task, context_size
@@ -233,18 +307,36 @@ class ContextSampler:
         # The context excludes the transition itself: draw among the other size-1 and skip it.
         ctx = (torch.rand(k, b, c, device=self.device) * (self.sizes[:, None, None] - 1)).long()
         ctx = ctx + (ctx >= idx[..., None]).long()
-        data = self.buffers.data
-        batch = {key: data[key][rows[:, None], idx] for key in ("obs", "actions", "rewards", "next_obs")}
+        picked = self.transitions[rows[:, None], idx]
+        batch = {part: picked[..., where] for part, where in self.layout.items()}
         batch["context"] = self.transitions[rows[:, None, None], ctx]
+        if self.teacher_q is not None:
+            batch["teacher_q"] = self.teacher_q[rows[:, None], idx]
         return batch
 
 
 ProgressFn = Callable[[int, dict], None]
 
 
+def centred(values: torch.Tensor) -> torch.Tensor:
+    """Values of candidate actions [N, n] less their mean at each state: what an argmax sees."""
+    return values - values.mean(-1, keepdim=True)
+
+
+def teacher_candidates(teachers: Teachers, obs: torch.Tensor, max_action: float) -> torch.Tensor:
+    """The actions each teacher's policy chooses among at ``obs`` [K, B, obs]: BCQ's proposals (G_j,
+    then xi_j), or uniform random ones for random shooting."""
+    if not teachers.is_bcq:
+        return max_action * (2 * torch.rand(*obs.shape[:2], teachers.agent.act_dim, device=obs.device) - 1)
+    candidates = teachers.generate(obs, bcq.sample_latent((*obs.shape[:2], teachers.agent.generator.latent_dim),
+                                                          obs.device))
+    return (candidates + teachers.perturbation(obs, candidates)).clamp(-max_action, max_action)
+
+
 def loss_terms(model: TiMe, teachers: Teachers, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """The terms of L in Algorithm 1, each a mean over the minibatch (values and predictions of
-    s', r in standardised units)."""
+    s', r in standardised units). Q_j(s, a) comes from ``batch["teacher_q"]`` where the sampler
+    precomputed it."""
     k, b = batch["obs"].shape[:2]
     flat = lambda x: x.reshape(k * b, -1)  # noqa: E731
     obs, actions = flat(batch["obs"]), flat(batch["actions"])
@@ -252,35 +344,49 @@ def loss_terms(model: TiMe, teachers: Teachers, batch: dict[str, torch.Tensor]) 
     # Test episodes start from the zero embedding of an empty context; optionally train on it
     # too, so that Q_S learns what it means (the value averaged over the train MDPs).
     keep = (torch.rand(k * b, 1, device=obs.device) >= model.config.empty_context_fraction).float()
-    embedding = model.embed(context, keep.expand(-1, context.shape[1]))
-    next_obs_hat, reward_hat = model.predict_normalized(obs, actions, embedding)
-    mean, std, d = model.transition_mean, model.transition_std, model.obs_dim
-    with torch.no_grad():
-        teacher_q = (flat(teachers.q(batch["obs"], batch["actions"])) - model.q_mean) / model.q_std
-    terms = {
-        "q": (model.q_normalized(obs, actions, embedding) - teacher_q).pow(2).mean(),
-        "next_obs": (next_obs_hat - (flat(batch["next_obs"]) - mean[-d:]) / std[-d:]).pow(2).sum(-1).mean(),
-        "reward": (reward_hat - (flat(batch["rewards"]) - mean[-d - 1]) / std[-d - 1]).pow(2).mean(),
-    }
-    if model.bcq_heads:
-        z = bcq.sample_latent((k, b, model.latent_dim), obs.device)
+    with model.autocast():
+        embedding = model.embed(context, keep.expand(-1, context.shape[1]))
+        next_obs_hat, reward_hat = model.predict_normalized(obs, actions, embedding)
         with torch.no_grad():
-            teacher_action = teachers.generate(batch["obs"], z)
-            teacher_perturbation = flat(teachers.perturbation(batch["obs"], teacher_action))
-        terms["generator"] = (model.generate(obs, flat(z), embedding) - flat(teacher_action)).pow(2).sum(-1).mean()
-        terms["perturbation"] = (model.perturbation(obs, flat(teacher_action), embedding)
-                                 - teacher_perturbation).pow(2).sum(-1).mean()
+            teacher_q = batch["teacher_q"] if "teacher_q" in batch else teachers.q(batch["obs"], batch["actions"])
+            teacher_q = (flat(teacher_q) - model.q_mean) / model.q_std
+        terms = {
+            "q": (model.q_normalized(obs, actions, embedding) - teacher_q).pow(2).mean(),
+            "next_obs": (next_obs_hat - model.standardize(flat(batch["next_obs"]), "next_obs")).pow(2).sum(-1).mean(),
+            "reward": (reward_hat - model.standardize(flat(batch["rewards"]), "rewards")).pow(2).mean(),
+        }
+        if model.config.ranking_loss:
+            n = model.config.act_candidates if model.bcq_heads else model.config.shooting_candidates
+            repeated = batch["obs"].repeat_interleave(n, dim=1)  # [K, B * n, obs]
+            with torch.no_grad(), torch.autocast(obs.device.type, enabled=False):
+                candidates = teacher_candidates(teachers, repeated, model.max_action)
+                gaps = centred(teachers.q(repeated, candidates).view(k * b, n)) / model.q_std
+            student = model.q_normalized(repeated.flatten(0, 1), candidates.flatten(0, 1),
+                                         embedding.repeat_interleave(n, dim=0)).view(k * b, n)
+            terms["q_ranking"] = (centred(student) - gaps).pow(2).mean()
+        if model.bcq_heads:
+            z = bcq.sample_latent((k, b, model.latent_dim), obs.device)
+            with torch.no_grad(), torch.autocast(obs.device.type, enabled=False):
+                teacher_action = teachers.generate(batch["obs"], z)
+                teacher_perturbation = flat(teachers.perturbation(batch["obs"], teacher_action))
+            terms["generator"] = (model.generate(obs, flat(z), embedding) - flat(teacher_action)).pow(2).sum(-1).mean()
+            terms["perturbation"] = (model.perturbation(obs, flat(teacher_action), embedding)
+                                     - teacher_perturbation).pow(2).sum(-1).mean()
     return terms
 
 
 def train(batches: list[dict[str, np.ndarray]], teachers: Teachers, max_action: float,
           config: TiMeConfig, seed: int = 0, device: str = "cpu", progress: ProgressFn | None = None,
           progress_every: int = 500) -> TiMe:
-    """Distil the K teachers into one TiMe model (Algorithm 1, lines 2-13)."""
+    """Distil the K teachers into one TiMe model (Algorithm 1, lines 2-13).
+
+    ``progress(update, info)`` is called every ``progress_every`` updates and at the last one;
+    ``info`` holds each loss term averaged over the updates since the previous call, the learning
+    rate and the updates/s so far."""
     torch.manual_seed(seed)
     if len(batches) != teachers.k:
         raise ValueError(f"{len(batches)} batches but {teachers.k} teachers")
-    sampler = ContextSampler(batches, device)
+    sampler = ContextSampler(batches, device, teachers)
     obs_dim, act_dim = batches[0]["obs"].shape[1], batches[0]["actions"].shape[1]
     latent_dim = teachers.agent.generator.latent_dim if teachers.is_bcq else 0
     if teachers.is_bcq:  # xi_S must be able to reach every correction xi_j makes
@@ -289,10 +395,11 @@ def train(batches: list[dict[str, np.ndarray]], teachers: Teachers, max_action: 
     with torch.no_grad():
         stats = sampler.sample(max(1, 20_000 // sampler.k), 1)
         transitions = torch.cat([stats[key] for key in ("obs", "actions", "rewards", "next_obs")], -1)
-        model.fit_normalization(transitions.flatten(0, 1), teachers.q(stats["obs"], stats["actions"]).flatten())
-    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
+        model.fit_normalization(transitions.flatten(0, 1), stats["teacher_q"].flatten())
+    # fused: one Adam kernel for all the heads' tensors (the step is a tenth of a toy-size update)
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, fused=True)
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, config.updates) if config.cosine_decay else None
-    start = time.perf_counter()
+    start, sums, since = time.perf_counter(), None, 0
     for update in range(1, config.updates + 1):
         terms = loss_terms(model, teachers, sampler.sample(config.batch_per_task, config.context_size))
         loss = terms["q"]
@@ -305,10 +412,123 @@ def train(batches: list[dict[str, np.ndarray]], teachers: Teachers, max_action: 
         optimizer.step()
         if schedule:
             schedule.step()
+        # summed on the device, read only when reported: no host sync in the loop
+        values = torch.stack([term.detach() for term in terms.values()])
+        sums, since = (values if sums is None else sums + values), since + 1
         if progress and (update % progress_every == 0 or update == config.updates):
+            means = (sums / since).tolist()
             progress(update, {"ups": update / (time.perf_counter() - start),
-                              **{name: float(term.detach()) for name, term in terms.items()}})
+                              "lr": optimizer.param_groups[0]["lr"], **dict(zip(terms, means))})
+            sums, since = None, 0
     return model
+
+
+# --------------------------------------------------------------------------- fidelity
+
+
+@torch.no_grad()
+def fidelity(model: TiMe, teachers: Teachers, held_out: list[dict[str, np.ndarray]],
+             contexts: list[dict[str, np.ndarray]], tasks: list[float], seed: int = 0,
+             states_per_task: int = 256) -> dict:
+    """What the distillation kept of each teacher, on ``states_per_task`` held-out transitions of
+    every train MDP, each with a context drawn from that MDP's ``contexts`` batch:
+
+    - ``q_error``: RMSE of Q_S against Q_j over the candidate actions at a state (G_j's with BCQ
+      teachers, uniform random ones for random shooting), relative to ``q_spread``, the spread (std)
+      of Q_j over those candidates; ``q_ranking_error`` the same after removing each state's mean
+      (what an argmax sees); ``q_agreement`` the share of states where Q_S and Q_j pick the same
+      candidate, ``q_regret`` what Q_S's pick loses in Q_j against Q_j's own pick, in spreads;
+      ``q_agreement_empty_context`` the agreement with the zero embedding that opens an episode;
+      ``q_buffer_rmse`` RMSE at the data's own actions, in Q_j's units;
+    - with BCQ teachers: ``generator_error`` the mean squared distance of G_S(s, z, M) to
+      G_j(s, z) for the same z, ``generator_error_to_average`` its distance to the average of all
+      teachers' G_i(s, z) and ``generator_teacher_to_average`` that of G_j itself (a G_S that ignored
+      M would match the average: its error to its teacher would be the last figure);
+      ``perturbation_error`` of xi_S(s, a, M) against xi_j(s, a) at a = G_j(s, z), against
+      ``perturbation_size``, the mean squared size of xi_j;
+    - ``probe``: a least-squares line from the embedding M to the task value, its R² on these
+      buffer contexts and its weights (``report`` applies them to the evaluation's embeddings).
+    """
+    device = model.transition_mean.device
+    generator = np.random.default_rng(seed)
+    torch.manual_seed(seed)
+    k, s, c = teachers.k, states_per_task, model.config.context_size
+    picks = [generator.choice(len(b["rewards"]), s, replace=len(b["rewards"]) < s) for b in held_out]
+    stack = lambda key: torch.as_tensor(np.stack([b[key][i] for b, i in zip(held_out, picks)]),  # noqa: E731
+                                        dtype=torch.float32, device=device)
+    obs, actions = stack("obs"), stack("actions")
+    sampler = ContextSampler(contexts, device)
+    ctx = (torch.rand(k, s, c, device=device) * sampler.sizes[:, None, None]).long()
+    context = sampler.transitions[torch.arange(k, device=device)[:, None, None], ctx]
+    embedding = model.embed(context.flatten(0, 1)).view(k, s, -1)
+
+    n = model.config.act_candidates if teachers.is_bcq else model.config.shooting_candidates
+    repeat = lambda x: x.repeat_interleave(n, dim=1)  # noqa: E731  [K, S, .] -> [K, S * n, .]
+    candidates = teacher_candidates(teachers, repeat(obs), model.max_action)
+    teacher_values = teachers.q(repeat(obs), candidates).view(k, s, n)
+    student_values = model.q(repeat(obs), candidates, repeat(embedding)).view(k, s, n)
+    empty_values = model.q(repeat(obs), candidates, torch.zeros_like(repeat(embedding))).view(k, s, n)
+    spread = teacher_values.std(-1).mean(-1)  # [K]
+    best, picked = teacher_values.argmax(-1), student_values.argmax(-1)
+    regret = teacher_values.max(-1).values - teacher_values.gather(-1, picked[..., None]).squeeze(-1)
+    per_task = {
+        "q_spread": spread,
+        "q_error": (student_values - teacher_values).pow(2).mean((1, 2)).sqrt() / spread,
+        "q_ranking_error": (centred(student_values) - centred(teacher_values)).pow(2).mean((1, 2)).sqrt() / spread,
+        "q_agreement": (picked == best).float().mean(-1),
+        "q_regret": regret.mean(-1) / spread,
+        "q_agreement_empty_context": (empty_values.argmax(-1) == best).float().mean(-1),
+        "q_buffer_rmse": (model.q(obs, actions, embedding) - teachers.q(obs, actions)).pow(2).mean((1, 2)).sqrt(),
+    }
+    if teachers.is_bcq:
+        z = bcq.sample_latent((k, s, model.latent_dim), device)
+        own = teachers.generate(obs, z)
+        # every teacher on every MDP's states: row i of [K, K * S, .] is teacher i
+        everyone = teachers.generate(obs.reshape(1, k * s, -1).expand(k, -1, -1),
+                                     z.reshape(1, k * s, -1).expand(k, -1, -1))
+        average = everyone.mean(0).view(k, s, -1)
+        student = model.generate(obs, z, embedding)
+        distance = lambda x, y: (x - y).pow(2).sum(-1).mean(-1)  # noqa: E731
+        teacher_perturbation = teachers.perturbation(obs, own)
+        per_task.update({
+            "generator_error": distance(student, own),
+            "generator_error_to_average": distance(student, average),
+            "generator_teacher_to_average": distance(own, average),
+            "perturbation_error": distance(model.perturbation(obs, own, embedding), teacher_perturbation),
+            "perturbation_size": teacher_perturbation.pow(2).sum(-1).mean(-1),
+        })
+    per_task = {name: value.cpu().numpy() for name, value in per_task.items()}
+    probe = linear_probe(embedding.flatten(0, 1).cpu().numpy(), np.repeat(np.asarray(tasks, dtype=np.float64), s))
+    return {
+        "states_per_task": s, "candidates": n, "context_size": c,
+        "held_out_transitions": [int(len(b["rewards"])) for b in held_out],
+        "mean": {name: float(value.mean()) for name, value in per_task.items()},
+        "per_task": [{"task": float(task), **{name: float(value[i]) for name, value in per_task.items()}}
+                     for i, task in enumerate(tasks)],
+        "probe": probe,
+    }
+
+
+def linear_probe(embeddings: np.ndarray, targets: np.ndarray) -> dict:
+    """Least-squares fit targets ~ embeddings @ w + b: its R² on the same points and (w, b)."""
+    design = np.concatenate([embeddings, np.ones((len(embeddings), 1))], 1)
+    coef, *_ = np.linalg.lstsq(design, targets, rcond=None)
+    return {"r2_buffer": r_squared(design @ coef, targets), "weights": coef[:-1].tolist(), "bias": float(coef[-1])}
+
+
+def r_squared(predicted: np.ndarray, targets: np.ndarray) -> float:
+    total = ((targets - targets.mean()) ** 2).sum()
+    return float(1 - ((targets - predicted) ** 2).sum() / total) if total > 0 else float("nan")
+
+
+@torch.no_grad()
+def buffer_embeddings(model: TiMe, batches: list[dict[str, np.ndarray]], per_task: int = 512,
+                      seed: int = 0) -> torch.Tensor:
+    """Each MDP's mean embedding over ``per_task`` contexts drawn from its batch: [K, embedding]."""
+    torch.manual_seed(seed)
+    sampler = ContextSampler(batches, model.transition_mean.device)
+    context = sampler.sample(per_task, model.config.context_size)["context"]
+    return model.embed(context.flatten(0, 1)).view(sampler.k, per_task, -1).mean(1)
 
 
 # --------------------------------------------------------------------------- zero-shot acting
@@ -331,24 +551,34 @@ class ZeroShotAgent:
     def embedding(self) -> torch.Tensor:
         return self.model.embed(self.context, self.mask)
 
+    def candidate_count(self) -> int:
+        return self.model.config.act_candidates if self.model.bcq_heads else self.model.config.shooting_candidates
+
+    def propose(self, obs: torch.Tensor, embedding: torch.Tensor, n: int) -> torch.Tensor:
+        """[N, obs], [N, embedding] -> [N, n, act]: BCQ's proposals (G_S, then xi_S), or uniform
+        random actions for random shooting."""
+        model = self.model
+        if not model.bcq_heads:
+            uniform = torch.rand(self.n, n, model.act_dim, generator=self.generator, device=self.device)
+            return model.max_action * (2 * uniform - 1)
+        obs, embedding = obs[:, None].expand(-1, n, -1), embedding[:, None].expand(-1, n, -1)
+        z = torch.randn(self.n, n, model.latent_dim, generator=self.generator, device=self.device).clamp(-0.5, 0.5)
+        candidates = model.generate(obs, z, embedding)
+        return (candidates + model.perturbation(obs, candidates, embedding)).clamp(-model.max_action, model.max_action)
+
+    def rank(self, obs: torch.Tensor, candidates: torch.Tensor, embedding: torch.Tensor) -> torch.Tensor:
+        """[N, obs], [N, n, act], [N, embedding] -> the value of each candidate [N, n]."""
+        n = candidates.shape[1]
+        return self.model.q(obs[:, None].expand(-1, n, -1), candidates,
+                            embedding[:, None].expand(-1, n, -1)).squeeze(-1)
+
     @torch.no_grad()
     def act(self, obs: np.ndarray) -> np.ndarray:
-        model, cfg = self.model, self.model.config
         obs_t = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
         embedding = self.embedding()
         self.last_embedding = embedding  # what this action was conditioned on, for the report's figure
-        n = cfg.act_candidates if model.bcq_heads else cfg.shooting_candidates
-        repeat = lambda x: x[:, None].expand(-1, n, -1)  # noqa: E731
-        if model.bcq_heads:
-            z = torch.randn(self.n, n, model.latent_dim, generator=self.generator,
-                            device=self.device).clamp(-0.5, 0.5)
-            candidates = model.generate(repeat(obs_t), z, repeat(embedding))
-            candidates = (candidates + model.perturbation(repeat(obs_t), candidates, repeat(embedding))
-                          ).clamp(-model.max_action, model.max_action)
-        else:
-            uniform = torch.rand(self.n, n, model.act_dim, generator=self.generator, device=self.device)
-            candidates = model.max_action * (2 * uniform - 1)
-        values = model.q(repeat(obs_t), candidates, repeat(embedding)).squeeze(-1)
+        candidates = self.propose(obs_t, embedding, self.candidate_count())
+        values = self.rank(obs_t, candidates, embedding)
         return candidates[torch.arange(self.n), values.argmax(1)].cpu().numpy()
 
     def observe(self, obs, actions, rewards, next_obs, episode_over) -> None:
@@ -362,8 +592,54 @@ class ZeroShotAgent:
         self.mask[over] = 0.0
 
 
-class FixedPolicy:
-    """A memoryless policy (teachers, baselines, random) in the same interface."""
+class PartSwapAgent(ZeroShotAgent):
+    """tiMe with some of its parts swapped for the teachers', to tell which part loses the return:
+    env i is train MDP ``rows[i]`` and its teacher is j = rows[i]. ``proposer`` "teacher" takes the
+    candidates from G_j and xi_j (BCQ teachers only), ``ranker`` "teacher" ranks them with Q_j, and
+    a given ``embedding`` [N, embedding] replaces the one inferred from the episode's context."""
+
+    def __init__(self, model: TiMe, teachers: Teachers, rows: list[int], proposer: str = "tiMe",
+                 ranker: str = "tiMe", embedding: torch.Tensor | None = None, seed: int = 0):
+        super().__init__(model, len(rows), seed)
+        if proposer == "teacher" and not teachers.is_bcq:
+            raise ValueError("Batch SAC teachers propose no candidates (tiMe acts by random shooting)")
+        if len(set(rows)) != len(rows):
+            raise ValueError("each train MDP at most once")
+        self.teachers, self.rows, self.proposer, self.ranker = teachers, list(rows), proposer, ranker
+        self.fixed_embedding = embedding
+
+    @torch.no_grad()
+    def embedding(self) -> torch.Tensor:
+        return super().embedding() if self.fixed_embedding is None else self.fixed_embedding
+
+    def as_teacher_input(self, x: torch.Tensor) -> torch.Tensor:
+        """[N, n, .] -> [K, n, .] with env i's rows at teacher rows[i] (the others zero)."""
+        full = torch.zeros(self.teachers.k, *x.shape[1:], device=x.device)
+        full[self.rows] = x
+        return full
+
+    def propose(self, obs, embedding, n):
+        if self.proposer != "teacher":
+            return super().propose(obs, embedding, n)
+        obs = self.as_teacher_input(obs[:, None].expand(-1, n, -1))
+        z = torch.randn(self.teachers.k, n, self.model.latent_dim, generator=self.generator,
+                        device=self.device).clamp(-0.5, 0.5)
+        candidates = self.teachers.generate(obs, z)
+        candidates = (candidates + self.teachers.perturbation(obs, candidates)).clamp(
+            -self.model.max_action, self.model.max_action)
+        return candidates[self.rows]
+
+    def rank(self, obs, candidates, embedding):
+        if self.ranker != "teacher":
+            return super().rank(obs, candidates, embedding)
+        n = candidates.shape[1]
+        values = self.teachers.q(self.as_teacher_input(obs[:, None].expand(-1, n, -1)),
+                                 self.as_teacher_input(candidates))
+        return values[self.rows].squeeze(-1)
+
+
+class MemorylessPolicy:
+    """A policy with no context (teachers, baselines, random) in the same interface."""
 
     def __init__(self, act: Callable[[np.ndarray], np.ndarray]):
         self.act = act
@@ -449,7 +725,10 @@ def load_model(path: str | Path, device: str = "cpu") -> TiMe:
             info = json.loads(f.metadata()["time"])
         model = TiMe(info["obs_dim"], info["act_dim"], info["max_action"], TiMeConfig(**info["config"]),
                      info["bcq_heads"], info["latent_dim"])
-        model.load_state_dict(load_file(str(path)))
+        # files from before P was named `predictor` call it `model`
+        tensors = {("predictor." + name[6:] if name.startswith("model.") else name): t
+                   for name, t in load_file(str(path)).items()}
+        model.load_state_dict(tensors)
     except Exception as e:  # safetensors, json and torch each raise their own kinds
         raise ValueError(f"{path}: not a readable tiMe weights file ({e})") from e
     return model.to(device).eval()
@@ -482,8 +761,12 @@ def main(argv: list[str] | None = None) -> None:
     def report(update, info):
         print(f"update {update}: " + ", ".join(f"{k} {v:.4g}" for k, v in info.items()))
 
-    model = train(batches, teachers, args.max_action, config, args.seed, args.device, report)
+    train_batches, held_out = split_holdout(batches, config.holdout_fraction, args.seed)
+    model = train(train_batches, teachers, args.max_action, config, args.seed, args.device, report)
     save_model(model, args.out)
+    if config.holdout_fraction > 0:
+        kept = fidelity(model, teachers, held_out, train_batches, list(range(len(batches))), args.seed)
+        print("fidelity on held-out transitions:", json.dumps(kept["mean"], indent=1))
     if args.env_id:
         env_kwargs = json.loads(args.env_kwargs)
         result = run_episodes(ZeroShotAgent(model, len(env_kwargs)), args.env_id, env_kwargs,

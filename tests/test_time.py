@@ -1,10 +1,13 @@
+import json
 from dataclasses import replace
 
 import numpy as np
+import pytest
 import torch
 import torch.nn as nn
-from helpers import random_walks
+from helpers import random_batches, random_walks
 
+import bcq
 import sac
 import tiMe
 
@@ -94,3 +97,75 @@ def test_model_file_roundtrip_and_damaged_file(tmp_path):
         assert "not a readable" in str(e)
     else:
         raise AssertionError("a truncated file was accepted")
+
+
+def test_precomputed_teacher_values_equal_the_ones_computed_on_the_fly():
+    batches = random_batches(3, 500, 5, 2)
+    teacher_agent = bcq.BCQ(3, 5, 2, 1.0, replace(bcq.BCQConfig(), hidden1=16, hidden2=16, vae_hidden=16))
+    teachers = tiMe.Teachers(teacher_agent.requires_grad_(False))
+    batch = tiMe.ContextSampler(batches, teachers=teachers).sample(64, 2)
+    with torch.no_grad():
+        on_the_fly = teachers.q(batch["obs"], batch["actions"])
+    assert batch["teacher_q"].shape == on_the_fly.shape == (3, 64, 1)
+    torch.testing.assert_close(batch["teacher_q"], on_the_fly)
+    # the transition's parts come out of the (s, a, r, s') layout where the buffers had them
+    row = np.flatnonzero(np.all(np.isclose(batches[1]["obs"], batch["obs"][1, 0].numpy()), 1))[0]
+    np.testing.assert_allclose(batch["next_obs"][1, 0].numpy(), batches[1]["next_obs"][row], rtol=1e-6)
+    np.testing.assert_allclose(batch["rewards"][1, 0, 0].item(), batches[1]["rewards"][row], rtol=1e-6)
+
+
+def test_holdout_split_is_disjoint_complete_and_never_empty():
+    batches = random_batches(2, 100, 3, 1)
+    train, held_out = tiMe.split_holdout(batches, 0.05, seed=0)
+    for whole, kept, held in zip(batches, train, held_out):
+        assert len(held["rewards"]) == 5 and len(kept["rewards"]) == 95
+        joined = np.sort(np.concatenate([kept["rewards"], held["rewards"]]))
+        np.testing.assert_array_equal(joined, np.sort(whole["rewards"]))
+    tiny = tiMe.split_holdout(random_batches(1, 3, 3, 1), 0.01, seed=0)
+    assert len(tiny[1][0]["rewards"]) == 1 and len(tiny[0][0]["rewards"]) == 2
+
+
+def test_fidelity_sees_a_generator_conditioned_on_the_mdp():
+    """Teachers that differ only by task (three random BCQ members) on the toy's random walks, whose
+    rewards give the goal away: G_S must match its own teacher far better than the task-averaged one,
+    and the embedding must carry the task. An untrained tiMe must not pass the same checks."""
+    goals = [0.0, np.pi / 2, np.pi]
+    batches = [random_walks(g, 40, seed=0) for g in goals]
+    teacher_agent = bcq.BCQ(3, 2, 2, 1.0, replace(bcq.BCQConfig(), hidden1=32, hidden2=32, vae_hidden=32))
+    teachers = tiMe.Teachers(teacher_agent.requires_grad_(False))
+    train, held_out = tiMe.split_holdout(batches, 0.1, seed=0)
+    config = replace(SMALL, updates=1500, batch_per_task=64, generator_layers=2, generator_width=64,
+                     perturbation_layers=2, perturbation_width=64, embedding_dim=8)
+    model = tiMe.train(train, teachers, 1.0, config, seed=0)
+    kept = tiMe.fidelity(model, teachers, held_out, train, goals, seed=0)
+    mean = kept["mean"]
+    print(json.dumps(mean, indent=1), kept["probe"]["r2_buffer"])
+    assert mean["generator_error"] < 0.3 * mean["generator_teacher_to_average"]
+    assert mean["generator_error_to_average"] > 0.5 * mean["generator_teacher_to_average"]
+    assert kept["probe"]["r2_buffer"] > 0.3  # one random-walk step near the start says little of the goal
+    assert len(kept["per_task"]) == 3 and kept["held_out_transitions"] == [120, 120, 120]
+    untrained = tiMe.TiMe(2, 2, 1.0, model.config, bcq_heads=True, latent_dim=model.latent_dim)
+    untrained.load_state_dict({**untrained.state_dict(), **{k: v for k, v in model.state_dict().items()
+                                                            if "mean" in k or "std" in k}})
+    baseline = tiMe.fidelity(untrained, teachers, held_out, train, goals, seed=0)["mean"]
+    assert baseline["generator_error"] > mean["generator_teacher_to_average"]
+
+
+def test_part_swap_agent_ranks_each_env_with_its_own_teacher():
+    teacher_agent = bcq.BCQ(3, 2, 2, 1.0, replace(bcq.BCQConfig(), hidden1=16, hidden2=16, vae_hidden=16))
+    teachers = tiMe.Teachers(teacher_agent.requires_grad_(False))
+    model = tiMe.TiMe(2, 2, 1.0, SMALL, bcq_heads=True, latent_dim=teacher_agent.generator.latent_dim)
+    rows = [2, 0]  # env 0 is train MDP 2, env 1 is train MDP 0
+    agent = tiMe.PartSwapAgent(model, teachers, rows, proposer="teacher", ranker="teacher",
+                               embedding=torch.zeros(2, 8))
+    obs = torch.randn(2, 2)
+    candidates = agent.propose(obs, agent.embedding(), 10)
+    values = agent.rank(obs, candidates, agent.embedding())
+    for env, row in enumerate(rows):
+        with torch.no_grad():
+            own = teacher_agent.critic.q1(obs[env].expand(10, -1)[None].expand(3, -1, -1),
+                                          candidates[env][None].expand(3, -1, -1))[row, :, 0]
+        torch.testing.assert_close(values[env], own)
+    assert agent.act(obs.numpy()).shape == (2, 2)
+    with pytest.raises(ValueError):
+        tiMe.PartSwapAgent(model, teachers, [0, 0])
