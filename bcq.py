@@ -36,6 +36,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 import torch.nn as nn
+from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
 BUFFER_KEYS = ("obs", "actions", "rewards", "next_obs", "terminations", "truncations")
@@ -86,8 +87,8 @@ class VectorizedLinear(nn.Module):
         self.fp32 = fp32
 
     def forward(self, x: torch.Tensor, members: int | None = None) -> torch.Tensor:
-        """``members``: use only the first that many members."""
-        weight, bias = self.weight[:members], self.bias[:members]
+        """``members``: use only the first that many members (one critic of a twin pair, say)."""
+        weight, bias = (self.weight, self.bias) if members is None else (self.weight[:members], self.bias[:members])
         if self.fp32 and x.dtype != torch.float32:  # bf16 hidden activations, an fp32 output
             with torch.autocast(x.device.type, enabled=False):
                 return torch.baddbmm(bias, x.float(), weight)
@@ -120,12 +121,11 @@ class Perturbation(nn.Module):
 class TwinCritic(nn.Module):
     """Q1 and Q2 of K agents as one ensemble of 2K members (member q*K + k is Q_q of agent k)."""
 
-    def __init__(self, k, obs_dim, act_dim, config: BCQConfig):
+    def __init__(self, k: int, obs_dim: int, act_dim: int, hidden: tuple[int, int]):
         super().__init__()
         self.k = k
         # bf16's spacing at |Q| ~ 100 is 0.5, coarser than the TD errors and action gaps Q must resolve
-        self.net = vectorized_mlp(2 * k, [obs_dim + act_dim, config.hidden1, config.hidden2, 1],
-                                  fp32_output=True)
+        self.net = vectorized_mlp(2 * k, [obs_dim + act_dim, *hidden, 1], fp32_output=True)
 
     def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """[K, B, obs], [K, B, act] -> [2, K, B, 1]."""
@@ -176,8 +176,8 @@ class BCQ(nn.Module):
         self.generator = Generator(k, obs_dim, act_dim, config, max_action)
         self.perturbation = Perturbation(k, obs_dim, act_dim, config, max_action)
         self.perturbation_target = Perturbation(k, obs_dim, act_dim, config, max_action)
-        self.critic = TwinCritic(k, obs_dim, act_dim, config)
-        self.critic_target = TwinCritic(k, obs_dim, act_dim, config)
+        self.critic = TwinCritic(k, obs_dim, act_dim, (config.hidden1, config.hidden2))
+        self.critic_target = TwinCritic(k, obs_dim, act_dim, (config.hidden1, config.hidden2))
         self.perturbation_target.load_state_dict(self.perturbation.state_dict())
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.perturbation_target.requires_grad_(False)
@@ -367,8 +367,6 @@ def save_agent(agent: BCQ, path: str | Path, metadata: dict | None = None) -> No
 
 def load_agent(path: str | Path, device: str = "cpu") -> BCQ:
     """Rebuild the agents saved by ``save_agent``; a damaged file raises ValueError."""
-    from safetensors import safe_open
-
     try:
         with safe_open(str(path), framework="pt") as f:
             info = json.loads(f.metadata()["bcq"])

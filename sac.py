@@ -39,6 +39,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 import torch.nn as nn
+from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
@@ -89,11 +90,13 @@ class VectorizedLinear(nn.Module):
         nn.init.uniform_(self.bias, -bound, bound)
         self.fp32 = fp32
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, members: int | None = None) -> torch.Tensor:
+        """``members``: use only the first that many members (one critic of a twin pair, say)."""
+        weight, bias = (self.weight, self.bias) if members is None else (self.weight[:members], self.bias[:members])
         if self.fp32 and x.dtype != torch.float32:  # bf16 hidden activations, an fp32 output
             with torch.autocast(x.device.type, enabled=False):
-                return torch.baddbmm(self.bias, x.float(), self.weight)
-        return torch.baddbmm(self.bias, x, self.weight)
+                return torch.baddbmm(bias, x.float(), weight)
+        return torch.baddbmm(bias, x, weight)
 
 
 def vectorized_mlp(members: int, sizes: list[int], fp32_output: bool = False) -> nn.Sequential:
@@ -110,11 +113,11 @@ def vectorized_mlp(members: int, sizes: list[int], fp32_output: bool = False) ->
 class TwinCritic(nn.Module):
     """Q1 and Q2 of K agents as one ensemble of 2K members (member q*K + k is Q_q of agent k)."""
 
-    def __init__(self, k: int, obs_dim: int, act_dim: int, hidden: int):
+    def __init__(self, k: int, obs_dim: int, act_dim: int, hidden: tuple[int, int]):
         super().__init__()
         self.k = k
         # bf16's spacing at |Q| ~ 100 is 0.5, coarser than the TD errors and action gaps Q must resolve
-        self.net = vectorized_mlp(2 * k, [obs_dim + act_dim, hidden, hidden, 1], fp32_output=True)
+        self.net = vectorized_mlp(2 * k, [obs_dim + act_dim, *hidden, 1], fp32_output=True)
 
     def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """[K, B, obs], [K, B, act] -> [2, K, B, 1]."""
@@ -157,8 +160,8 @@ class SAC(nn.Module):
         super().__init__()
         self.k, self.obs_dim, self.act_dim, self.config = k, obs_dim, act_dim, config
         self.actor = Actor(k, obs_dim, act_dim, config.hidden, low, high)
-        self.critic = TwinCritic(k, obs_dim, act_dim, config.hidden)
-        self.critic_target = TwinCritic(k, obs_dim, act_dim, config.hidden)
+        self.critic = TwinCritic(k, obs_dim, act_dim, (config.hidden, config.hidden))
+        self.critic_target = TwinCritic(k, obs_dim, act_dim, (config.hidden, config.hidden))
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.critic_target.requires_grad_(False)
         self.log_alpha = nn.Parameter(torch.zeros(k, 1, 1))
@@ -409,6 +412,25 @@ def train_batch(agent: SAC, buffer: ReplayBuffer, updates: int, progress: Progre
     return agent
 
 
+def train_batch_agents(batches: list[dict[str, np.ndarray]], low, high, config: SACConfig, updates: int,
+                       seed: int = 0, device: str = "cpu", progress: ProgressFn | None = None,
+                       on_chunk: Callable[[int, SAC], None] | None = None, chunks: int = 1) -> SAC:
+    """Batch SAC (paper section 5.1): one agent per batch (dicts of arrays with ``BUFFER_KEYS``), each
+    trained for ``updates`` gradient steps on its batch alone, with no env at all. ``on_chunk(updates
+    done, agent)`` runs after each of ``chunks`` equal shares of the updates."""
+    torch.manual_seed(seed)
+    buffer = ReplayBuffer.from_batches(batches, device)
+    agent = SAC(buffer.k, batches[0]["obs"].shape[1], buffer.act_dim, low, high, config).to(device)
+    done = 0
+    for chunk in range(1, chunks + 1):
+        n = updates * chunk // chunks - done
+        train_batch(agent, buffer, n, progress and (lambda u, info, base=done: progress(base + u, info)))
+        done += n
+        if on_chunk:
+            on_chunk(done, agent)
+    return agent
+
+
 # --------------------------------------------------------------------------- saving
 
 
@@ -425,8 +447,6 @@ def save_agent(agent: SAC, path: str | Path, metadata: dict | None = None) -> No
 
 def load_agent(path: str | Path, device: str = "cpu") -> SAC:
     """Rebuild the agents saved by ``save_agent``; a damaged file raises ValueError."""
-    from safetensors import safe_open
-
     try:
         with safe_open(str(path), framework="pt") as f:
             info = json.loads(f.metadata()["sac"])
@@ -470,14 +490,10 @@ def main(argv: list[str] | None = None) -> None:
             print(f"step {step}: " + ", ".join(f"{key} {np.round(value, 2)}" for key, value in info.items()))
 
     if args.buffers:
-        torch.manual_seed(args.seed)
-        batches = [load_batch(p) for p in args.buffers]
-        buffer = ReplayBuffer.from_batches(batches, args.device)
         space = gym.make(args.env_id, **env_kwargs[0]).action_space
-        agent = SAC(buffer.k, buffer.data["obs"].shape[2], buffer.act_dim, space.low, space.high,
-                    config).to(args.device)
-        train_batch(agent, buffer, args.updates, report)
-        if len(env_kwargs) == buffer.k:
+        agent = train_batch_agents([load_batch(p) for p in args.buffers], space.low, space.high, config,
+                                   args.updates, args.seed, args.device, report)
+        if len(env_kwargs) == agent.k:
             print("eval return per MDP:", evaluate(agent, make_vector_env(args.env_id, env_kwargs),
                                                     config.eval_episodes, args.seed + 10_000))
     else:
