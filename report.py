@@ -1,7 +1,8 @@
-"""Tables and figures from a run folder's files (only ``cli.py`` imports this).
+"""Tables and figures from a run folder's files; imports nothing from the project.
 
 Reads ``eval/results.json``, ``eval/trajectories.npz``, ``eval/embeddings.npz`` and ``curves/`` and
-writes PNGs to ``plots/``. Nothing here trains or acts: a report can be redrawn from the files alone.
+writes PNGs to ``plots/``; the results tables are Rich tables for ``cli.py`` to print. Nothing here
+trains or acts: a report can be redrawn from the files alone. A damaged file raises ValueError.
 """
 
 from __future__ import annotations
@@ -16,6 +17,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from rich import box  # noqa: E402
+from rich.table import Table  # noqa: E402
 
 METHOD_ORDER = ["tiMe", "teacher", "oracle", "batch_sac", "bcq_merged", "random"]
 
@@ -177,6 +180,58 @@ def seed_scores(runs: list[Path], tasks: list[float]) -> dict[str, dict[float, l
                 scores.setdefault(row["method"], {}).setdefault(task, []).append(row["normalized"])
     rank = {m: i for i, m in enumerate(METHOD_ORDER)}
     return dict(sorted(scores.items(), key=lambda item: rank.get(item[0], len(rank))))
+
+
+NORMALIZED = "normalized = (R - R_random) / (R_reference - R_random)"
+
+
+def results_table(run: Path, config: dict) -> Table:
+    """Per method: return (normalized) on each test task, the mean normalized score over them, and
+    the mean return over the train tasks and over the unseen sweep."""
+    rows = score_rows(run)
+    references = {row["reference"] for row in rows if row["split"] != "sweep" and row["reference"]}
+    table = Table(title=f"zero-shot returns: {run.name}", box=box.SIMPLE_HEAD,
+                  caption=f"return (normalized); {NORMALIZED}, reference: "
+                          f"{' or '.join(sorted(references)) or 'none yet'}")
+    table.add_column("method")
+    for task in config["test_tasks"]:
+        table.add_column(f"test {task:.4g}", justify="right")
+    for column in ("test normalized", "train return", "sweep return"):
+        table.add_column(column, justify="right")
+    for method in dict.fromkeys(r["method"] for r in rows):  # score_rows gives the report's order
+        mine = [r for r in rows if r["method"] == method]
+        cells, scores = [], []
+        for task in config["test_tasks"]:
+            row = next((r for r in mine if np.isclose(r["task"], task)), None)
+            if row is None:
+                cells.append("")
+            elif row["normalized"] is None:
+                cells.append(f"{row['return_mean']:.1f}")
+            else:
+                scores.append(row["normalized"])
+                cells.append(f"{row['return_mean']:.1f} ({row['normalized']:.2f})")
+        means = [np.mean([r["return_mean"] for r in mine if r["split"] == split]) if
+                 any(r["split"] == split for r in mine) else None for split in ("train", "sweep")]
+        table.add_row(method, *cells, f"{np.mean(scores):.2f}" if scores else "",
+                      *("" if m is None else f"{m:.1f}" for m in means))
+    return table
+
+
+def seed_table(runs: list[Path], config: dict) -> Table:
+    """Normalized score per method and test task, mean ± std over the given runs (seeds) of the
+    family of ``config`` (one of theirs)."""
+    tasks = config["test_tasks"]
+    scores = seed_scores(runs, tasks)
+    table = Table(title=f"normalized zero-shot score over {len(runs)} runs ({config['family']})",
+                  box=box.SIMPLE_HEAD, caption=f"mean ± std over runs; {NORMALIZED}")
+    table.add_column("method")
+    for task in tasks:
+        table.add_column(f"test {task:.4g}", justify="right")
+    table.add_column("runs", justify="right")
+    for method, per_task in scores.items():
+        cells = [f"{np.mean(v):.2f} ± {np.std(v):.2f}" if (v := per_task.get(t)) else "" for t in tasks]
+        table.add_row(method, *cells, str(max(len(v) for v in per_task.values())))
+    return table
 
 
 def plot_oracle_curves(run: Path, out: Path) -> Path | None:

@@ -31,8 +31,8 @@ from torch.profiler import ProfilerActivity, profile, record_function
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import bcq  # noqa: E402
-import cli  # noqa: E402
 import envs  # noqa: E402
+import pipeline  # noqa: E402
 import sac  # noqa: E402
 
 K, OBS_DIM, ACT_DIM, BUFFER_SIZE = 29, 17, 6, 10_000
@@ -90,7 +90,7 @@ def main() -> None:
     parser.add_argument("--calls", type=int, default=100)
     args = parser.parse_args()
     torch.manual_seed(0)
-    settings = cli.phase_settings("default", "halfcheetah")
+    settings = pipeline.phase_settings("default", "halfcheetah")
     sac_config = sac.SACConfig(**settings["collect"])
     bcq_config = bcq.BCQConfig(**settings["extract"]["teacher"]["bcq"])
     batches = random_batches(np.random.default_rng(0))

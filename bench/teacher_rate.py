@@ -21,7 +21,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import bcq  # noqa: E402
-import cli  # noqa: E402
+import pipeline  # noqa: E402
 
 
 def updates_per_second(sampler: bcq.BatchSampler, config: bcq.BCQConfig, obs_dim: int, act_dim: int,
@@ -43,12 +43,13 @@ def main() -> None:
     parser.add_argument("--updates", type=int, default=1000)
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args()
-    config = cli.open_run(args.run, "cpu")
+    run = pipeline.Run.open(args.run, "cpu")
+    config = run.config
     teacher = config["phases"]["extract"]["teacher"]
     if teacher["kind"] != "bcq":
         raise SystemExit(f"{args.run}: its teachers are {teacher['kind']}, not BCQ")
-    obs_dim, act_dim, max_action = cli.env_spaces(config)
-    sampler = bcq.BatchSampler(cli.load_buffers(args.run, config))
+    obs_dim, act_dim, max_action = run.spaces()
+    sampler = bcq.BatchSampler(run.buffers())
     settings = bcq.BCQConfig(**teacher["bcq"])
     rates = {precision: updates_per_second(sampler, replace(settings, precision=precision), obs_dim, act_dim,
                                            max_action, args.updates) for precision in bcq.PRECISIONS}

@@ -1,0 +1,676 @@
+"""The tiMe pipeline over a run folder: presets, the folder itself, the phases and evaluation.
+
+No Typer and no Rich here: phases report through ``Progress`` (bars and lines of note), so a script
+or a notebook drives them as ``cli.py`` does, for instance with plain printed lines::
+
+    run = pipeline.Run.prepare("point", None, "smoke", 0, "cpu", Path("runs/try"))
+    for phase in pipeline.PHASES:
+        phase(run, pipeline.PrintProgress())
+
+Every file is written atomically (``Run.write``: a temp file in the same folder, then
+``os.replace``), and a phase is marked done in ``phases.json`` only after all its outputs are in
+place, so re-running into the same folder continues from the first phase that is not done.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import platform
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, replace
+from datetime import datetime
+from pathlib import Path
+from typing import Any, Protocol
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+import bcq
+import envs
+import report
+import sac
+import tiMe
+
+FAMILIES = envs.FAMILIES
+
+
+class BadInput(Exception):
+    """A user mistake: reported as one line with exit status 2."""
+
+
+# --------------------------------------------------------------------------- presets
+
+# Budgets per preset and family, as overrides of each algorithm file's config. `smoke` runs in
+# seconds (tests); `default` is sized for a 2-core CPU; `paper` keeps the paper's budgets and
+# network sizes (appendix B, rlkit SAC, Fujimoto's BCQ) and is meant for a GPU.
+SMALL_TIME = dict(embedding_dim=8, encoder_width=32, state_action_width=32, state_action_dim=16,
+                  model_width=8, q_width=32, generator_layers=2, generator_width=32,
+                  perturbation_layers=2, perturbation_width=32, batch_per_task=16)
+SMALL_BCQ = dict(hidden1=32, hidden2=32, vae_hidden=32, batch_size=64)
+SMOKE_MUJOCO = dict(teacher=dict(SMALL_BCQ, updates=200), batch_sac=dict(hidden=32, batch_size=64),
+                    batch_sac_updates=200, distill=dict(SMALL_TIME, updates=200), episodes=1)
+PAPER_TIME = {
+    "point": dict(),  # TiMeConfig's defaults are the toy's sizes
+    "hopper": dict(embedding_dim=8, encoder_layers=3, encoder_width=256, state_action_layers=4,
+                   state_action_width=16, state_action_dim=8, model_layers=2, model_width=4,
+                   q_layers=8, q_width=128, batch_per_task=2),
+    "halfcheetah": dict(embedding_dim=64, encoder_layers=7, encoder_width=512, state_action_layers=7,
+                        state_action_width=512, state_action_dim=64, model_layers=1, model_width=64,
+                        q_layers=8, q_width=512, generator_layers=7, generator_width=750,
+                        perturbation_layers=7, perturbation_width=400, batch_per_task=2),
+}
+# Departures from the paper's toy distillation (lr 3e-4, constant), measured in BENCHMARKS.md: a
+# higher, cosine-annealed learning rate fits Q_S to the precision random shooting needs, and a
+# tenth of the samples with an empty context teach Q_S the zero embedding that opens each episode.
+TOY_DISTILL = dict(lr=1e-3, cosine_decay=True, batch_per_task=128, empty_context_fraction=0.1)
+# Departures of the MuJoCo `default` presets from appendix B, all to fit 90 minutes on a 2-core CPU
+# (BENCHMARKS.md has the measured wall times): SAC hidden 128 instead of 256 and 0.5 updates per env
+# step instead of 1; 40k (hopper) and 30k (halfcheetah) env steps per MDP instead of 1M and 60k; BCQ
+# 20k updates at 128-wide networks and VAE instead of 400-300 / 750; tiMe 10k updates instead of
+# 200k, 4 transitions per MDP per minibatch instead of 2, and on halfcheetah a 2x128 set encoder and
+# 3x128 Q_S instead of 7x512 and 8x512. The oracle always gets the collect phase's budget.
+PRESETS: dict[str, dict[str, dict]] = {
+    "smoke": {
+        "point": dict(
+            collect=dict(total_steps=600, learning_starts=200, hidden=32, batch_size=64, eval_every=300),
+            teacher=dict(hidden=32, batch_size=64), teacher_updates=300,
+            batch_sac=dict(hidden=32, batch_size=64), batch_sac_updates=300,
+            distill=dict(SMALL_TIME, updates=300), episodes=1),
+        "hopper": dict(
+            SMOKE_MUJOCO,
+            collect=dict(total_steps=1_000, learning_starts=500, hidden=32, batch_size=64, eval_every=500)),
+        "halfcheetah": dict(
+            SMOKE_MUJOCO,
+            collect=dict(total_steps=800, learning_starts=400, hidden=32, batch_size=64, eval_every=400)),
+    },
+    "default": {
+        "point": dict(
+            collect=dict(total_steps=5_000, learning_starts=1_000, hidden=64, batch_size=128, eval_every=500),
+            teacher=dict(hidden=64, batch_size=128), teacher_updates=10_000,
+            batch_sac=dict(hidden=64, batch_size=128), batch_sac_updates=10_000,
+            distill=dict(TOY_DISTILL, updates=40_000), episodes=5),
+        "hopper": dict(
+            collect=dict(total_steps=40_000, learning_starts=5_000, hidden=128, update_ratio=0.5,
+                         eval_every=5_000),
+            teacher=dict(hidden1=128, hidden2=128, vae_hidden=128, updates=20_000),
+            batch_sac=dict(hidden=128), batch_sac_updates=10_000,
+            distill=dict(PAPER_TIME["hopper"], updates=10_000, batch_per_task=4), episodes=2),
+        "halfcheetah": dict(
+            collect=dict(total_steps=30_000, learning_starts=2_000, hidden=128, update_ratio=0.5,
+                         eval_every=2_000),
+            teacher=dict(hidden1=128, hidden2=128, vae_hidden=128, updates=20_000),
+            batch_sac=dict(hidden=128), batch_sac_updates=10_000,
+            distill=dict(embedding_dim=64, encoder_layers=2, encoder_width=128, q_layers=3, q_width=128,
+                         updates=10_000, batch_per_task=4), episodes=2),
+    },
+    "paper": {
+        "point": dict(
+            collect=dict(total_steps=10_000, learning_starts=1_000, eval_every=1_000),
+            teacher=dict(), teacher_updates=10_000, batch_sac=dict(), batch_sac_updates=10_000,
+            distill=dict(TOY_DISTILL, updates=40_000), episodes=5),
+        "hopper": dict(
+            collect=dict(total_steps=1_000_000, learning_starts=1_000, eval_every=10_000),
+            teacher=dict(updates=100_000), batch_sac=dict(), batch_sac_updates=100_000,
+            distill=dict(PAPER_TIME["hopper"], updates=200_000), episodes=5),
+        "halfcheetah": dict(
+            collect=dict(total_steps=60_000, learning_starts=1_000, eval_every=2_000),
+            teacher=dict(updates=50_000), batch_sac=dict(), batch_sac_updates=50_000,
+            distill=dict(PAPER_TIME["halfcheetah"], updates=200_000), episodes=5),
+    },
+}
+
+
+def phase_settings(preset: str, family: str, precision: str = "fp32") -> dict:
+    """Every setting of every phase, as stored in a run's config.json. ``precision`` applies to the
+    SAC and BCQ updates (collect, extract, oracle); tiMe's distillation, a small share of a run,
+    stays float32."""
+    p = PRESETS[preset][family]
+    sac_config = replace(sac.SACConfig(), precision=precision)
+    if family == "point":  # the toy's phase 1 is Batch SAC per MDP (paper section 5.1)
+        teacher = {"kind": "batch_sac", "updates": p["teacher_updates"],
+                   "sac": asdict(replace(sac_config, **p["teacher"]))}
+    else:
+        teacher = {"kind": "bcq", "bcq": asdict(replace(bcq.BCQConfig(precision=precision), **p["teacher"]))}
+    return {
+        "collect": asdict(replace(sac_config, **p["collect"])),
+        "extract": {"teacher": teacher, "batch_sac": {
+            "updates": p["batch_sac_updates"], "sac": asdict(replace(sac_config, **p["batch_sac"]))}},
+        "distill": asdict(replace(tiMe.TiMeConfig(), **p["distill"])),
+        "evaluate": {"episodes": p["episodes"]},
+    }
+
+
+# What each phase adds to the run's seed, so that no two phases draw the same random numbers. A run
+# records the table in config.json ("seed_offsets"); runs from before the table use these values,
+# which are the ones those runs had. (sac.py and bcq.py add 10_000 for their own evaluations, and
+# tiMe.py's command line 20_000 for its test: those stay each file's own business.)
+SEED_OFFSETS = {"collect": 0, "teachers": 1, "batch_sac": 2, "distill": 3, "bcq_merged": 4,
+                "value_check": 30_000, "evaluate": 40_000, "oracle": 50_000}
+
+
+# --------------------------------------------------------------------------- progress
+
+
+class Progress(Protocol):
+    """How a phase reports: bars it starts, updates and advances, and lines of note."""
+
+    def bar(self, description: str, total: float) -> Any: ...
+
+    def update(self, bar: Any, completed: float | None = None, status: str | None = None) -> None: ...
+
+    def advance(self, bar: Any) -> None: ...
+
+    def note(self, text: str) -> None: ...
+
+
+@dataclass
+class _Bar:
+    description: str
+    total: float
+    completed: float = 0
+    status: str = ""
+    tenth: int = 0
+    start: float = field(default_factory=time.perf_counter)
+
+
+class PrintProgress:
+    """Progress as plain lines (scripts, notebooks, log files): a bar's line at every tenth of it,
+    written on ``update``, and every note."""
+
+    def __init__(self, write: Callable[[str], None] = print):
+        self.write, self.bars = write, []
+
+    def bar(self, description: str, total: float) -> int:
+        self.bars.append(_Bar(description, total))
+        return len(self.bars) - 1
+
+    def update(self, bar: int, completed: float | None = None, status: str | None = None) -> None:
+        b = self.bars[bar]
+        b.completed = b.completed if completed is None else completed
+        b.status = b.status if status is None else status
+        tenth = int(10 * b.completed / b.total) if b.total else 0
+        if tenth > b.tenth:
+            b.tenth = tenth
+            self.write(f"{b.description}: {b.completed:.0f}/{b.total:.0f} {b.status} "
+                       f"({time.perf_counter() - b.start:.0f} s)")
+
+    def advance(self, bar: int) -> None:
+        self.bars[bar].completed += 1
+
+    def note(self, text: str) -> None:
+        self.write(text)
+
+
+def rate(progress: Progress, bar, unit: str = "updates/s") -> Callable[[int, dict], None]:
+    """An algorithm file's progress callback that moves ``bar`` and shows the rate."""
+    def on_progress(step: int, info: dict) -> None:
+        progress.update(bar, step, f"{info['ups']:.0f} {unit}")
+    return on_progress
+
+
+# --------------------------------------------------------------------------- the run folder
+
+
+def versions() -> dict[str, str]:
+    import mujoco
+
+    return {"python": platform.python_version(), "torch": torch.__version__,
+            "gymnasium": gym.__version__, "mujoco": mujoco.__version__, "numpy": np.__version__}
+
+
+def resolve_device(device: str) -> str:
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if device == "cuda" and not torch.cuda.is_available():
+        raise BadInput("--device cuda asked for, but torch sees no CUDA device")
+    if device not in ("cpu", "cuda"):
+        raise BadInput(f"unknown device {device!r}; choose auto, cpu or cuda")
+    return device
+
+
+def read_config(path: Path) -> dict:
+    """The config of an existing run folder, or BadInput if the folder is not a bmrl run."""
+    try:
+        config = json.loads((path / "config.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        raise BadInput(f"{path} is not a bmrl run folder (no readable config.json)") from None
+    if not isinstance(config, dict) or config.get("bmrl_run") != 1:
+        raise BadInput(f"{path} is not a bmrl run folder (config.json is not a bmrl run's)")
+    return config
+
+
+def checked(read, *args):
+    """Read a run's file with ``read``; a damaged file becomes BadInput (its first line)."""
+    try:
+        return read(*args)
+    except (OSError, ValueError) as e:
+        raise BadInput(str(e).splitlines()[0]) from None
+
+
+class Run:
+    """A run folder: its config, its done marks (``phases.json``) and the files the phases share."""
+
+    def __init__(self, path: Path, config: dict):
+        self.path, self.config = path, config
+
+    @classmethod
+    def prepare(cls, family: str, mdps: int | None, preset: str, seed: int, device: str,
+                out: Path | None, precision: str = "fp32") -> Run:
+        """Validate the request and create (or reopen, for a resume) the run folder and its config."""
+        if family not in FAMILIES:
+            raise BadInput(f"unknown family {family!r}; choose one of {', '.join(FAMILIES)}")
+        if preset not in PRESETS:
+            raise BadInput(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
+        fam = FAMILIES[family]
+        n = fam.default_mdps if mdps is None else mdps
+        if n < 1:
+            raise BadInput(f"--mdps must be at least 1, got {n}")
+        if not 0 <= seed < 2**31:  # phases add offsets to the seed; numpy takes 0 .. 2**32 - 1
+            raise BadInput(f"--seed must be in [0, 2**31), got {seed}")
+        device = resolve_device(device)
+        if precision not in sac.PRECISIONS:
+            raise BadInput(f"unknown precision {precision!r}; choose one of {', '.join(sac.PRECISIONS)}")
+        if out is None:
+            stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+            out = Path("runs") / f"{family}-n{n}-s{seed}-{stamp}"
+        config = {
+            "bmrl_run": 1, "family": family, "env_id": fam.env_id, "parameter": fam.parameter,
+            "mdps": n, "train_tasks": fam.train_tasks(n), "test_tasks": list(fam.test_tasks),
+            "preset": preset, "seed": seed, "seed_offsets": SEED_OFFSETS, "precision": precision,
+            "device": device, "versions": versions(), "phases": phase_settings(preset, family, precision),
+        }
+        if out.exists() and not out.is_dir():
+            raise BadInput(f"--out {out} exists and is not a folder")
+        if out.is_dir() and any(out.iterdir()):
+            existing = {"precision": "fp32", **read_config(out)}  # runs from before --precision are fp32
+            keys = ("family", "mdps", "preset", "seed", "precision")
+            if any(existing.get(key) != config[key] for key in keys):
+                held = ", ".join(f"{key}={existing.get(key)}" for key in keys)
+                raise BadInput(f"--out {out} holds another run ({held}); choose another folder")
+            return cls(out, {**existing, "device": device})  # a resumed run uses this machine's device
+        run = cls(out, config)
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+            run.write("config.json", config)
+        except OSError as e:
+            raise BadInput(f"cannot write the run folder {out}: {e.strerror or e}") from None
+        return run
+
+    @classmethod
+    def open(cls, path: Path, device: str = "auto") -> Run:
+        """An existing run folder, on this machine's ``device``."""
+        if not path.is_dir():
+            raise BadInput(f"{path} is not a folder")
+        config = read_config(path)
+        missing = [key for key in ("family", "env_id", "parameter", "mdps", "train_tasks", "test_tasks", "seed",
+                                   "device", "phases") if key not in config]
+        if missing:
+            raise BadInput(f"{path}/config.json lacks {', '.join(missing)}")
+        if config["family"] not in FAMILIES:
+            raise BadInput(f"{path}: unknown family {config['family']!r} in config.json")
+        return cls(path, {**config, "device": resolve_device(device)})
+
+    def seed(self, name: str) -> int:
+        """The seed of one part of the run: the run's seed plus that part's offset."""
+        return self.config["seed"] + {**SEED_OFFSETS, **self.config.get("seed_offsets", {})}[name]
+
+    def folder(self, name: str) -> Path:
+        (self.path / name).mkdir(exist_ok=True)
+        return self.path / name
+
+    def write(self, name: str, data) -> None:
+        """Write a file of the run atomically: a dict of arrays as .npz, a str as text, else JSON."""
+        path = self.path / name
+        tmp = path.with_name(path.name + ".tmp")
+        if path.suffix == ".npz":
+            with open(tmp, "wb") as f:
+                np.savez(f, **data)
+        elif isinstance(data, str):
+            tmp.write_text(data)
+        else:
+            tmp.write_text(json.dumps(data, indent=2) + "\n")
+        os.replace(tmp, path)
+
+    def done(self) -> dict:
+        """Phases whose outputs are complete; an unreadable phases.json means none is."""
+        try:
+            done = json.loads((self.path / "phases.json").read_text())
+        except (OSError, json.JSONDecodeError):
+            return {}
+        return done if isinstance(done, dict) else {}
+
+    def mark_done(self, phase: str, wall_s: float) -> None:
+        done = self.done()
+        done[phase] = {"wall_s": round(wall_s, 2), "device": self.config["device"],
+                       "finished": datetime.now().isoformat(timespec="seconds")}
+        self.write("phases.json", done)
+
+    def require(self, phase: str) -> None:
+        if phase not in self.done():
+            raise BadInput(f"{self.path} has no {phase} phase yet: run `bmrl {phase} {self.path}` first")
+
+    def spaces(self) -> tuple[int, int, float]:
+        """obs_dim, act_dim and the action bound of the run's env."""
+        env = gym.make(self.config["env_id"])
+        env.close()
+        return env.observation_space.shape[0], env.action_space.shape[0], float(env.action_space.high[0])
+
+    def buffers(self) -> list[dict[str, np.ndarray]]:
+        """The run's K batches, checked against the family's env: BadInput if anything is off."""
+        if "collect" not in self.done():
+            raise BadInput(f"{self.path} has no complete buffers: run `bmrl collect` first")
+        obs_dim, act_dim, _ = self.spaces()
+        batches = []
+        for k in range(self.config["mdps"]):
+            path = self.path / "buffers" / f"task_{k:02d}.npz"
+            batch = checked(sac.load_batch, path)
+            if len(batch["rewards"]) < 2:
+                raise BadInput(f"{path}: a batch needs at least 2 transitions (one to learn from, one as context)")
+            for key, dim in (("obs", obs_dim), ("next_obs", obs_dim), ("actions", act_dim)):
+                if batch[key].ndim != 2 or batch[key].shape[1] != dim:
+                    raise BadInput(f"{path}: {key} has shape {batch[key].shape}, but {self.config['env_id']} "
+                                   f"needs {dim} columns")
+            batches.append(batch)
+        return batches
+
+    def weights(self, name: str, file: str, load, k: int | None = None):
+        """A weights file of the run, checked against the run's env and (given ``k``) its number of agents."""
+        obs_dim, act_dim, _ = self.spaces()
+        agent = checked(load, self.path / file, self.config["device"])
+        inner = getattr(agent, "agent", agent)  # tiMe.Teachers wraps its agent
+        if (inner.obs_dim, inner.act_dim) != (obs_dim, act_dim) or k not in (None, getattr(inner, "k", None)):
+            raise BadInput(f"{self.path}: the {name} weights do not fit this run's {self.config['mdps']} MDPs of "
+                           f"{self.config['env_id']}; re-run the phase that wrote {file}")
+        return agent
+
+
+# --------------------------------------------------------------------------- phases
+
+
+def phase(name: str, needs: str | None = None, note: str = "{name}: already done"):
+    """The bookkeeping of every phase, written once: a phase that phases.json says is done is skipped
+    (unless ``again``), the phase it needs must be done, and it is timed and marked done once all its
+    outputs are in place."""
+    def wrap(body):
+        @functools.wraps(body)
+        def run_phase(run: Run, progress: Progress, again: bool = False, **options) -> None:
+            if name in run.done() and not again:
+                progress.note(note.format(name=name, run=run.path))
+                return
+            if needs:
+                run.require(needs)
+            start = time.perf_counter()
+            body(run, progress, **options)
+            run.mark_done(name, time.perf_counter() - start)
+        return run_phase
+    return wrap
+
+
+def sac_online(run: Run, progress: Progress, description: str, tasks: list[float], seed: int,
+               show_eval: bool = False):
+    """SAC from scratch on each of ``tasks`` with the collect phase's settings: (agent, buffer, curve)."""
+    sac_cfg = sac.SACConfig(**run.config["phases"]["collect"])
+    bar = progress.bar(description, sac_cfg.total_steps)
+    last_eval = ""
+
+    def on_progress(step: int, info: dict) -> None:
+        nonlocal last_eval
+        if "eval_return" in info:
+            last_eval = f"eval return {np.mean(info['eval_return']):.1f}"
+        status = f"{info['sps'] * len(tasks):.0f} env steps/s"
+        progress.update(bar, step, f"{status}  {last_eval}" if show_eval else status)
+
+    env_kwargs = [{run.config["parameter"]: task} for task in tasks]
+    return sac.train_online(run.config["env_id"], env_kwargs, sac_cfg, seed, run.config["device"], on_progress)
+
+
+@phase("collect", note="collect: already done in {run}")
+def collect(run: Run, progress: Progress) -> None:
+    """Phase 0: online SAC on every train MDP; each replay buffer becomes that MDP's batch."""
+    config = run.config
+    _, buffer, curve = sac_online(run, progress, "collect (SAC)", config["train_tasks"], run.seed("collect"),
+                                  show_eval=True)
+    for k, task in enumerate(config["train_tasks"]):
+        batch = buffer.to_numpy(k)
+        sac.save_batch(run.folder("buffers") / f"task_{k:02d}.npz", batch)
+        run.write(f"buffers/task_{k:02d}.json", {
+            "env_id": config["env_id"], "parameter": config["parameter"], "task": task,
+            "steps": int(len(batch["rewards"])), "seed": config["seed"], "source": "sac online"})
+        rows = "".join(f"{int(row[0])},{row[1 + k]:.6g}\n" for row in curve)
+        run.folder("curves")
+        run.write(f"curves/task_{k:02d}.csv", "env_steps,eval_return\n" + rows)
+
+
+def batch_sac(batches, settings: dict, max_action: float, seed: int, device: str, progress: Progress,
+              description: str, on_chunk=None, chunks: int = 1) -> sac.SAC:
+    """Batch SAC (paper section 5.1) with a bar: one agent per given batch, trained with no env at all."""
+    bar = progress.bar(description, settings["updates"])
+    return sac.train_batch_agents(batches, -max_action, max_action, sac.SACConfig(**settings["sac"]),
+                                  settings["updates"], seed, device, rate(progress, bar), on_chunk, chunks)
+
+
+def bcq_agents(batches, cfg: bcq.BCQConfig, max_action: float, seed: int, device: str, progress: Progress,
+               description: str) -> bcq.BCQ:
+    bar = progress.bar(description, cfg.updates)
+    return bcq.train(batches, max_action, cfg, seed, device, rate(progress, bar))
+
+
+@phase("extract")
+def extract(run: Run, progress: Progress) -> None:
+    """Phase 1: a teacher per MDP (BCQ; Batch SAC for the toy) and the Batch SAC baseline."""
+    config = run.config
+    batches = run.buffers()
+    _, _, max_action = run.spaces()
+    settings, device = config["phases"]["extract"], config["device"]
+    teachers, baselines = run.folder("teachers"), run.folder("baselines")
+    teacher = settings["teacher"]
+    if teacher["kind"] == "bcq":
+        cfg = bcq.BCQConfig(**teacher["bcq"])
+        agent = bcq_agents(batches, cfg, max_action, run.seed("teachers"), device, progress, "extract: BCQ teachers")
+        bcq.save_agent(agent, teachers / "teachers.safetensors")
+    else:
+        agent = batch_sac(batches, teacher, max_action, run.seed("teachers"), device, progress,
+                          "extract: Batch SAC teachers")
+        sac.save_agent(agent, teachers / "teachers.safetensors")
+
+    # The baseline that shows MDP mis-identification: Batch SAC on all batches merged, no task
+    # information. Every tenth of training, its value estimate at each train task's first state
+    # is set against the discounted return it actually gets there.
+    merged = {key: np.concatenate([b[key] for b in batches]) for key in sac.BUFFER_KEYS}
+    env_kwargs = [{config["parameter"]: task} for task in config["train_tasks"]]
+    rows = ["updates,task,value_estimate,discounted_return,return"]
+
+    def value_check(updates: int, agent: sac.SAC) -> None:
+        result = tiMe.run_episodes(tiMe.FixedPolicy(lambda o: agent.act(o, deterministic=True)),
+                                   config["env_id"], env_kwargs, 1, run.seed("value_check"), agent.config.gamma)
+        first_states = np.stack([t[0] for t in result["trajectories"]])
+        for task, value, disc, ret in zip(config["train_tasks"], agent.value(first_states),
+                                          result["discounted_returns"][:, 0], result["returns"][:, 0]):
+            rows.append(f"{updates},{task:.6g},{value:.6g},{disc:.6g},{ret:.6g}")
+
+    baseline = batch_sac([merged], settings["batch_sac"], max_action, run.seed("batch_sac"), device, progress,
+                         "extract: Batch SAC (merged)", value_check, chunks=10)
+    sac.save_agent(baseline, baselines / "batch_sac.safetensors")
+    run.folder("curves")
+    run.write("curves/batch_sac_value.csv", "\n".join(rows) + "\n")
+    if teacher["kind"] == "bcq":
+        # The second context-free baseline: one BCQ, with the teachers' settings, on all batches merged.
+        merged_bcq = bcq_agents([merged], cfg, max_action, run.seed("bcq_merged"), device, progress,
+                                "extract: BCQ (merged)")
+        bcq.save_agent(merged_bcq, baselines / "bcq_merged.safetensors")
+
+
+@phase("distill", needs="extract")
+def distill(run: Run, progress: Progress) -> None:
+    """Phase 2: tiMe distils the teachers into Q_S (G_S, xi_S) with the set encoder f and E, P."""
+    batches = run.buffers()
+    _, _, max_action = run.spaces()
+    teachers = checked(tiMe.load_teachers, run.path / "teachers" / "teachers.safetensors", run.config["device"])
+    if teachers.k != len(batches):
+        raise BadInput(f"{run.path}: {teachers.k} teachers for {len(batches)} buffers; re-run `bmrl extract`")
+    cfg = tiMe.TiMeConfig(**run.config["phases"]["distill"])
+    bar = progress.bar("distill: tiMe", cfg.updates)
+    model = tiMe.train(batches, teachers, max_action, cfg, run.seed("distill"), run.config["device"],
+                       rate(progress, bar))
+    tiMe.save_model(model, run.folder("model") / "time.safetensors")
+
+
+@phase("oracle")
+def oracle(run: Run, progress: Progress) -> None:
+    """The paper's comparison: SAC trained online from scratch on each test task, with the per-MDP
+    budget of the collect phase. It is the normalized score's reference and never trains tiMe."""
+    tasks = run.config["test_tasks"]
+    agent, _, curve = sac_online(run, progress, "oracle: SAC on the test tasks", tasks, run.seed("oracle"))
+    sac.save_agent(agent, run.folder("oracle") / "oracle.safetensors")
+    rows = "".join(f"{int(row[0])},{task:.6g},{row[1 + k]:.6g}\n" for k, task in enumerate(tasks) for row in curve)
+    run.folder("curves")
+    run.write("curves/oracle.csv", "env_steps,task,eval_return\n" + rows)
+
+
+# --------------------------------------------------------------------------- evaluation
+
+
+def sweep_tasks(config: dict) -> list[float]:
+    """Unseen tasks across the whole interval: the midpoints between neighbouring train tasks."""
+    train = np.sort(np.asarray(config["train_tasks"], dtype=np.float64))
+    return ((train[:-1] + train[1:]) / 2).tolist()
+
+
+def evaluation_tasks(config: dict, tasks: list[float] | None = None) -> list[float]:
+    """``tasks``, checked against the family's interval (default: train, test and sweep tasks), sorted
+    and without repeats."""
+    fam = FAMILIES[config["family"]]
+    if tasks:
+        outside = [t for t in tasks if not fam.contains(t)]
+        if outside:
+            raise BadInput(f"task {outside[0]:g} is outside {fam.name}'s interval [{fam.low:g}, {fam.high:g}]")
+    else:
+        tasks = config["train_tasks"] + config["test_tasks"] + sweep_tasks(config)
+    unique: list[float] = []
+    for task in sorted(tasks):
+        if not unique or not np.isclose(task, unique[-1]):
+            unique.append(float(task))
+    return unique
+
+
+class EmbeddingLog:
+    """tiMe's zero-shot agent, keeping every embedding it acts on (not the zero vector that opens
+    an episode), for the embedding-against-task figure."""
+
+    def __init__(self, agent: tiMe.ZeroShotAgent):
+        self.agent, self.env_index, self.embeddings = agent, [], []
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        informed = (self.agent.mask.sum(1) > 0).cpu().numpy()
+        actions = self.agent.act(obs)
+        self.env_index.append(np.flatnonzero(informed))
+        self.embeddings.append(self.agent.last_embedding.cpu().numpy()[informed])
+        return actions
+
+    def observe(self, *args) -> None:
+        self.agent.observe(*args)
+
+
+def split_of(task: float, config: dict) -> str:
+    if any(np.isclose(task, config["train_tasks"])):
+        return "train"
+    return "test" if any(np.isclose(task, config["test_tasks"])) else "sweep"
+
+
+def rows_of(tasks: list[float], among: list[float]) -> list[int]:
+    """For each task, the index of the same task in ``among`` (one agent per task there)."""
+    return [int(np.argmin(np.abs(np.asarray(among) - t))) for t in tasks]
+
+
+def evaluation_methods(run: Run, tasks: list[float], seed: int) -> tuple[dict, sac.SAC]:
+    """Each method's policy and the tasks it is evaluated on (the teachers and the oracle only on
+    the tasks they were trained on; tiMe and the context-free baselines everywhere), and the Batch
+    SAC baseline itself, whose value estimates are recorded too."""
+    config = run.config
+    _, act_dim, max_action = run.spaces()
+    model = run.weights("model", "model/time.safetensors", tiMe.load_model)
+    teachers = run.weights("teachers", "teachers/teachers.safetensors", tiMe.load_teachers, config["mdps"])
+    batch_sac_agent = run.weights("Batch SAC baseline", "baselines/batch_sac.safetensors", sac.load_agent, 1)
+    seen = [t for t in tasks if split_of(t, config) == "train"]
+    seen_rows = rows_of(seen, config["train_tasks"])
+    rng = np.random.default_rng(seed)
+    methods = {
+        "tiMe": (EmbeddingLog(tiMe.ZeroShotAgent(model, len(tasks), seed)), tasks),
+        "teacher": (tiMe.FixedPolicy(lambda o: teachers.act(o, seen_rows)), seen),
+        "batch_sac": (tiMe.FixedPolicy(lambda o: batch_sac_agent.act(o, deterministic=True)), tasks),
+    }
+    if config["phases"]["extract"]["teacher"]["kind"] == "bcq":
+        bcq_merged = run.weights("merged BCQ baseline", "baselines/bcq_merged.safetensors", bcq.load_agent, 1)
+        methods["bcq_merged"] = (tiMe.FixedPolicy(bcq_merged.act), tasks)
+    if "oracle" in run.done():
+        oracle = run.weights("oracle", "oracle/oracle.safetensors", tiMe.load_teachers, len(config["test_tasks"]))
+        tested = [t for t in tasks if any(np.isclose(t, config["test_tasks"]))]
+        tested_rows = rows_of(tested, config["test_tasks"])
+        methods["oracle"] = (tiMe.FixedPolicy(lambda o: oracle.act(o, tested_rows)), tested)
+    methods["random"] = (tiMe.FixedPolicy(lambda o: rng.uniform(-max_action, max_action, (len(o), act_dim))),
+                         tasks)
+    return methods, batch_sac_agent
+
+
+def evaluate_tasks(run: Run, progress: Progress, tasks: list[float] | None = None,
+                   episodes: int | None = None) -> list[dict]:
+    """Zero-shot evaluation of tiMe and the baselines on ``tasks`` (default: train, test and sweep
+    tasks, with tiMe's embeddings logged too); merges its records into eval/results.json."""
+    run.require("distill")
+    config = run.config
+    default_tasks = not tasks
+    tasks = evaluation_tasks(config, tasks)
+    episodes = episodes or config["phases"]["evaluate"]["episodes"]
+    seed = run.seed("evaluate")
+    methods, batch_sac_agent = evaluation_methods(run, tasks, seed)
+    obs_dim = run.spaces()[0]
+    bar = progress.bar("evaluate", len(methods))
+    records, trajectories = [], {}
+    for method, (policy, method_tasks) in methods.items():
+        progress.update(bar, status=method)
+        if not method_tasks:
+            progress.advance(bar)
+            continue
+        env_kwargs = [{config["parameter"]: t} for t in method_tasks]
+        result = tiMe.run_episodes(policy, config["env_id"], env_kwargs, episodes, seed)
+        for i, task in enumerate(method_tasks):
+            returns = result["returns"][i]
+            record = {"method": method, "task": float(task), "split": split_of(task, config),
+                      "episodes": episodes, "return_mean": float(returns.mean()),
+                      "return_std": float(returns.std()), "returns": returns.tolist(),
+                      "discounted_return_mean": float(result["discounted_returns"][i].mean())}
+            if "mean_velocity" in result:
+                record["mean_velocity"] = float(result["mean_velocity"][i].mean())
+            if method == "batch_sac":
+                record["value_estimate"] = float(batch_sac_agent.value(result["trajectories"][i][:1])[0])
+            records.append(record)
+            if obs_dim == 2:  # the toy's trajectories are positions, worth a picture
+                trajectories[f"{method}/{task:.6g}"] = result["trajectories"][i]
+        progress.advance(bar)
+    run.folder("eval")
+    old = checked(report.load_results, run.path)
+    fresh = {(r["method"], round(r["task"], 9)) for r in records}
+    merged = [r for r in old if (r["method"], round(r["task"], 9)) not in fresh] + records
+    run.write("eval/results.json", sorted(merged, key=lambda r: (r["method"], r["task"])))
+    if trajectories:
+        old_trajectories = checked(report.load_eval_arrays, run.path, "trajectories")
+        run.write("eval/trajectories.npz", {**old_trajectories, **trajectories})
+    log = methods["tiMe"][0]
+    if default_tasks and log.embeddings:
+        run.write("eval/embeddings.npz", {"tasks": np.asarray(tasks), "task_index": np.concatenate(log.env_index),
+                                          "embeddings": np.concatenate(log.embeddings)})
+    return merged
+
+
+@phase("evaluate", needs="distill")
+def evaluate(run: Run, progress: Progress, episodes: int | None = None) -> None:
+    """The evaluate phase: ``evaluate_tasks`` on the default tasks (records for other tasks, from
+    ``evaluate_tasks`` alone, do not stand in for it)."""
+    evaluate_tasks(run, progress, None, episodes)
+
+
+PHASES = (collect, extract, distill, oracle, evaluate)
