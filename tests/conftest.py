@@ -1,11 +1,6 @@
-import sys
-from pathlib import Path
-
+import helpers  # noqa: F401  (puts the project on sys.path before any test file imports it)
 import pytest
 import torch
-
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 
 @pytest.fixture(autouse=True)

@@ -1,11 +1,33 @@
-"""Data makers shared by the test files."""
+"""Data makers and checks shared by the test files; importing it puts the project on sys.path."""
+
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import torch
+from typer.testing import CliRunner
 
-import envs
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import cli  # noqa: E402
+import envs  # noqa: E402
 
 KEYS = ("obs", "actions", "rewards", "next_obs", "terminations", "truncations")
+runner = CliRunner()
+
+
+def invoke(*args):
+    """`bmrl ARGS...`, in-process."""
+    return runner.invoke(cli.app, [str(a) for a in args])
+
+
+def assert_bad_input(result, fragment):
+    assert result.exit_code == 2, result.output
+    assert fragment in result.output, result.output
+    assert "Traceback" not in result.output
+    assert len(result.output.strip().splitlines()) == 1, result.output
 
 
 def random_batches(k, n, obs_dim, act_dim, seed=0):
@@ -33,6 +55,40 @@ def random_walks(goal_angle, episodes, seed):
     return {key: np.asarray(value, dtype=np.float32) for key, value in rows.items()}
 
 
+def task_slice(batched: torch.nn.Module, k: int, shared: tuple[str, ...] = ()) -> dict[str, torch.Tensor]:
+    """Agent k's weights from a batched model, laid out as a lone (K = 1) agent's; the weights whose
+    names start with one of ``shared`` belong to every agent."""
+    out = {}
+    for name, value in batched.state_dict().items():
+        if name.startswith("critic"):  # twin critics: member q*K + k
+            out[name] = value.view(2, batched.k, *value.shape[1:])[:, k]
+        elif name.startswith(shared):
+            out[name] = value
+        else:
+            out[name] = value[k:k + 1]
+    return out
+
+
+def assert_updates_like_lone_agents(batched, make_lone, sample, steps: int, shared: tuple[str, ...] = ()) -> None:
+    """The batched-against-lone check: after ``steps`` updates on the minibatches of ``sample()``, each
+    agent k of ``batched`` has the losses and weights of a lone agent (``make_lone()``, K = 1) that
+    started from agent k's weights and was updated on slice k of the same minibatches."""
+    lones = []
+    for j in range(batched.k):
+        lone = make_lone()
+        lone.load_state_dict(task_slice(batched, j, shared))
+        lones.append(lone)
+    for _ in range(steps):
+        batch = sample()
+        losses = batched.update(batch)
+        for j, lone in enumerate(lones):
+            lone_losses = lone.update({key: value[j:j + 1] for key, value in batch.items()})
+            torch.testing.assert_close(lone_losses["q_loss"], losses["q_loss"][j:j + 1])
+    for j, lone in enumerate(lones):
+        for name, value in task_slice(batched, j, shared).items():
+            torch.testing.assert_close(lone.state_dict()[name], value, rtol=1e-5, atol=1e-6, msg=name)
+
+
 def assert_close_to_plain(fast: torch.nn.Module, plain: torch.nn.Module, start: dict[str, torch.Tensor]) -> None:
     """After the same updates from the same ``start`` weights, each weight of ``fast`` lands within a
     quarter of how far ``plain``'s moved, yet the two are not identical (``fast`` did run differently)."""
@@ -41,3 +97,10 @@ def assert_close_to_plain(fast: torch.nn.Module, plain: torch.nn.Module, start: 
         if moved > 0:
             assert (fast.state_dict()[name] - value).norm() < 0.25 * moved, name
     assert not torch.equal(fast.state_dict()["critic.net.0.weight"], plain.state_dict()["critic.net.0.weight"])
+
+
+def run_alone(tmp_path: Path, files: tuple[str, ...], *args: str) -> subprocess.CompletedProcess:
+    """``python ARGS...`` in ``tmp_path``, a folder that holds only copies of ``files`` from the project."""
+    for name in files:
+        (tmp_path / name).write_text((ROOT / name).read_text())
+    return subprocess.run([sys.executable, *args], cwd=tmp_path, capture_output=True, text=True, timeout=300)

@@ -1,49 +1,23 @@
-import subprocess
-import sys
+import inspect
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from helpers import assert_close_to_plain, random_batches, random_walks
+from helpers import assert_close_to_plain, assert_updates_like_lone_agents, random_batches, random_walks, run_alone
 
 import bcq
 import envs
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def task_slice(batched: bcq.BCQ, k: int) -> dict[str, torch.Tensor]:
-    """Agent k's weights from the batched model, laid out as a lone (K = 1) agent's."""
-    out = {}
-    for name, value in batched.state_dict().items():
-        if name.startswith("critic"):  # twin critics: member q*K + k
-            out[name] = value.view(2, batched.k, *value.shape[1:])[:, k]
-        else:
-            out[name] = value[k:k + 1]
-    return out
+import sac
 
 
 def test_agent_k_of_the_batched_model_updates_like_a_lone_agent():
     config = replace(bcq.BCQConfig(), hidden1=24, hidden2=16, vae_hidden=20, batch_size=8, target_candidates=4)
     k, obs_dim, act_dim = 3, 4, 2
     batched = bcq.BCQ(k, obs_dim, act_dim, 1.0, config)
-    lones = []
-    for j in range(k):
-        lone = bcq.BCQ(1, obs_dim, act_dim, 1.0, config)
-        lone.load_state_dict(task_slice(batched, j))
-        lones.append(lone)
     sampler = bcq.BatchSampler(random_batches(k, 100, obs_dim, act_dim))
-    for _ in range(4):
-        batch = sampler.sample(config.batch_size, config, batched.generator.latent_dim)
-        losses = batched.update(batch)
-        for j, lone in enumerate(lones):
-            lone_losses = lone.update({key: value[j:j + 1] for key, value in batch.items()})
-            torch.testing.assert_close(lone_losses["q_loss"], losses["q_loss"][j:j + 1])
-    for j, lone in enumerate(lones):
-        for name, value in task_slice(batched, j).items():
-            torch.testing.assert_close(lone.state_dict()[name], value, rtol=1e-5, atol=1e-6, msg=name)
+    assert_updates_like_lone_agents(batched, lambda: bcq.BCQ(1, obs_dim, act_dim, 1.0, config),
+                                    lambda: sampler.sample(config.batch_size, config, batched.generator.latent_dim), 4)
 
 
 def test_bf16_updates_stay_close_to_fp32_with_the_critics_output_in_fp32():
@@ -70,10 +44,21 @@ def test_bf16_updates_stay_close_to_fp32_with_the_critics_output_in_fp32():
 def test_actions_stay_within_a_perturbation_of_the_generator_and_the_bounds():
     config = replace(bcq.BCQConfig(), hidden1=16, hidden2=16, vae_hidden=16)
     agent = bcq.BCQ(2, 3, 2, 0.5, config)
-    actions = agent.act(np.random.default_rng(0).normal(size=(6, 3)))  # 3 states per agent
+    obs = np.random.default_rng(0).normal(size=(6, 3))  # 3 states per agent
+    torch.manual_seed(1)
+    actions = agent.act(obs)
     assert actions.shape == (6, 2) and np.abs(actions).max() <= 0.5 + 1e-6
+    # the same latents again: each action is one of G's proposals, moved by at most phi * max_action
+    torch.manual_seed(1)
+    n = config.act_candidates
+    repeated = torch.as_tensor(obs, dtype=torch.float32).view(2, 3, 3).repeat_interleave(n, dim=1)
+    with torch.no_grad():
+        proposals = agent.generator.decode(repeated, bcq.sample_latent((2, 3 * n, agent.generator.latent_dim), "cpu"))
+    gaps = (torch.as_tensor(actions).view(2, 3, 1, 2) - proposals.view(2, 3, n, 2)).abs().amax(-1).amin(-1)
+    assert (gaps <= config.phi * 0.5 + 1e-6).all(), gaps
 
 
+@pytest.mark.slow
 def test_bcq_beats_the_random_behaviour_policy_of_its_data():
     batch = random_walks(np.pi / 2, episodes=100, seed=0)
     behaviour_return = batch["rewards"].reshape(100, 30).sum(1).mean()
@@ -98,14 +83,24 @@ def test_weights_roundtrip_and_damaged_file(tmp_path):
 
 
 def test_bcq_runs_copied_alone(tmp_path):
-    (tmp_path / "bcq.py").write_text((ROOT / "bcq.py").read_text())
     batch = random_walks(0.0, episodes=5, seed=0)
     with open(tmp_path / "b.npz", "wb") as f:
         np.savez(f, **batch)
-    run = lambda *args: subprocess.run([sys.executable, "bcq.py", *args], cwd=tmp_path,  # noqa: E731
-                                       capture_output=True, text=True, timeout=300)
+    run = lambda *args: run_alone(tmp_path, ("bcq.py",), "bcq.py", *args)  # noqa: E731
     assert run("--help").returncode == 0
     result = run("b.npz", "--updates", "20", "--hidden1", "16", "--hidden2", "16", "--vae-hidden", "16",
                  "--out", "w.safetensors")
     assert result.returncode == 0, result.stderr
     assert (tmp_path / "w.safetensors").exists()
+
+
+def test_the_parts_bcq_copies_from_sac_are_still_the_same_source():
+    """bcq.py and sac.py each run alone, so each holds its own copy of these; they must not drift apart."""
+    same = lambda name: inspect.getsource(getattr(sac, name)) == inspect.getsource(getattr(bcq, name))  # noqa: E731
+    for name in ("_doc", "VectorizedLinear", "vectorized_mlp", "load_batch"):
+        assert same(name), name
+    assert inspect.getsource(sac.SAC.autocast) == inspect.getsource(bcq.BCQ.autocast)
+    assert sac.BUFFER_KEYS == bcq.BUFFER_KEYS and sac.PRECISIONS == bcq.PRECISIONS
+    # BCQ's twin critic also answers Q1 alone (BCQ acts on Q1); apart from that, it is SAC's
+    bcq_critic = inspect.getsource(bcq.TwinCritic).replace(inspect.getsource(bcq.TwinCritic.q1), "")
+    assert inspect.getsource(sac.TwinCritic).rstrip() == bcq_critic.rstrip()

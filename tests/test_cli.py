@@ -1,24 +1,11 @@
+import ast
 import json
 
 import numpy as np
 import pytest
-from typer.testing import CliRunner
+from helpers import ROOT, assert_bad_input, invoke
 
-import cli
 import sac
-
-runner = CliRunner()
-
-
-def invoke(*args):
-    return runner.invoke(cli.app, [str(a) for a in args])
-
-
-def assert_bad_input(result, fragment):
-    assert result.exit_code == 2, result.output
-    assert fragment in result.output
-    assert "Traceback" not in result.output
-    assert len(result.output.strip().splitlines()) == 1, result.output
 
 
 def test_families_table_lists_every_family():
@@ -92,3 +79,24 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, point_run):
     assert (point_run / "config.json").read_text() == before
     # a folder that cannot be created
     assert_bad_input(invoke("collect", "point", "--out", other / "notes.txt" / "run"), "cannot write")
+
+
+def test_imports_run_one_way():
+    """cli -> pipeline -> tiMe -> bcq, sac; cli -> report; pipeline may read results through report."""
+    project = {path.stem for path in ROOT.glob("*.py")}
+
+    def imported(path):
+        tree = ast.parse(path.read_text())
+        names = {alias.name.split(".")[0] for node in ast.walk(tree) if isinstance(node, ast.Import)
+                 for alias in node.names}
+        names |= {node.module.split(".")[0] for node in ast.walk(tree)
+                  if isinstance(node, ast.ImportFrom) and node.module}
+        return names & project
+
+    allowed = {"envs": set(), "sac": set(), "bcq": set(), "report": set(), "tiMe": {"bcq", "sac"},
+               "pipeline": {"bcq", "envs", "report", "sac", "tiMe"}, "cli": {"pipeline", "report"}}
+    assert set(allowed) == project
+    for name, may in allowed.items():
+        assert imported(ROOT / f"{name}.py") <= may, name
+    for script in (ROOT / "bench").glob("*.py"):
+        assert "cli" not in imported(script), script.name

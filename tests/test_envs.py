@@ -1,14 +1,12 @@
-import subprocess
 import sys
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import pytest
+from helpers import ROOT, run_alone
 
 import envs
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def rollout(env, seed, steps, actions=None):
@@ -99,17 +97,10 @@ def test_train_tasks_are_evenly_spaced_with_ends():
     assert envs.FAMILIES["hopper"].contains(1.3) and not envs.FAMILIES["hopper"].contains(2.5)
 
 
-def run_alone(tmp_path, filename, *args):
-    (tmp_path / filename).write_text((ROOT / filename).read_text())
-    return subprocess.run([sys.executable, *args], cwd=tmp_path, capture_output=True, text=True,
-                          timeout=120)
-
-
 def test_envs_runs_copied_alone(tmp_path):
-    result = run_alone(tmp_path, "envs.py", "envs.py", "point", "--task", "1.0")
+    result = run_alone(tmp_path, ("envs.py",), "envs.py", "point", "--task", "1.0")
     assert result.returncode == 0, result.stderr
     assert "return" in result.stdout
-    result = subprocess.run([sys.executable, "-c", "import envs, gymnasium as g; "
-                             "print(type(g.make('bmrl/HalfCheetahVel-v0').unwrapped).__name__)"],
-                            cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    result = run_alone(tmp_path, ("envs.py",), "-c", "import envs, gymnasium as g; "
+                       "print(type(g.make('bmrl/HalfCheetahVel-v0').unwrapped).__name__)")
     assert result.stdout.strip() == "HalfCheetahVel", result.stderr

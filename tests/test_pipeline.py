@@ -5,22 +5,9 @@ import shutil
 
 import numpy as np
 import pytest
-from typer.testing import CliRunner
+from helpers import assert_bad_input, invoke
 
-import cli
-
-runner = CliRunner()
-
-
-def invoke(*args):
-    return runner.invoke(cli.app, [str(a) for a in args])
-
-
-def assert_bad_input(result, fragment):
-    assert result.exit_code == 2, result.output
-    assert fragment in result.output, result.output
-    assert "Traceback" not in result.output
-    assert len(result.output.strip().splitlines()) == 1, result.output
+import pipeline
 
 
 @pytest.fixture(scope="module")
@@ -164,3 +151,28 @@ def test_oracle_curve_format_and_evaluate_oracle_on_a_run_without_one(tmp_path):
     records = json.loads((out / "eval" / "results.json").read_text())
     assert sorted(r["task"] for r in records if r["method"] == "oracle") == pytest.approx(config["test_tasks"])
     assert "oracle" in json.loads((out / "phases.json").read_text())
+
+
+def test_a_run_from_before_the_seed_table_resumes_and_evaluates_as_before(smoke_run, tmp_path):
+    config = json.loads((smoke_run / "config.json").read_text())
+    assert config["seed_offsets"] == pipeline.SEED_OFFSETS  # a new run records the table
+    old = tmp_path / "old"
+    shutil.copytree(smoke_run, old)
+    del config["seed_offsets"]  # as runs written before it
+    (old / "config.json").write_text(json.dumps(config))
+    done = json.loads((old / "phases.json").read_text())
+    del done["evaluate"]
+    (old / "phases.json").write_text(json.dumps(done))
+    result = invoke("run", "point", "--preset", "smoke", "--out", old)
+    assert result.exit_code == 0, result.output
+    assert (old / "eval" / "results.json").read_bytes() == (smoke_run / "eval" / "results.json").read_bytes()
+
+
+def test_a_script_drives_a_phase_with_plain_progress_lines(tmp_path):
+    lines = []
+    run = pipeline.Run.prepare("point", None, "smoke", 0, "cpu", tmp_path / "script")
+    pipeline.collect(run, pipeline.PrintProgress(lines.append))
+    assert any(line.startswith("collect (SAC): 600/600 ") for line in lines), lines
+    assert "collect" in run.done() and (run.path / "buffers" / "task_02.npz").exists()
+    pipeline.collect(run, pipeline.PrintProgress(lines.append))
+    assert lines[-1] == f"collect: already done in {run.path}"

@@ -4,9 +4,8 @@ import json
 
 import numpy as np
 import pytest
-from typer.testing import CliRunner
+from helpers import invoke
 
-import cli
 import report
 
 TRAIN, TEST = [0.0, 1.0, 2.0], [0.5, 1.5]
@@ -93,10 +92,10 @@ def test_report_draws_every_figure_from_the_files_alone(tmp_path):
 
 def test_report_command_tables_one_run_and_several(tmp_path):
     runs = [fabricated_run(tmp_path / "a", (-100.0, -50.0)), fabricated_run(tmp_path / "b", (-150.0, -50.0))]
-    result = CliRunner().invoke(cli.app, ["report", *map(str, runs)])
+    result = invoke("report", *runs)
     assert result.exit_code == 0, result.output
     assert "-100.0 (0.67)" in result.output  # one run: return (normalized) per test task
     assert "0.50 ± 0.17" in result.output  # over runs: tiMe at 0.5 is 0.67 and 0.33
     (tmp_path / "a" / "eval" / "embeddings.npz").write_bytes(b"not an npz")
-    result = CliRunner().invoke(cli.app, ["report", str(tmp_path / "a")])
+    result = invoke("report", tmp_path / "a")
     assert result.exit_code == 2 and "not a readable embeddings file" in result.output

@@ -1,31 +1,16 @@
-import subprocess
-import sys
+import copy
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from helpers import assert_close_to_plain, random_batches
+from helpers import assert_close_to_plain, assert_updates_like_lone_agents, random_batches, run_alone, task_slice
 
 import envs
 import sac
 
-ROOT = Path(__file__).resolve().parents[1]
 POINT = envs.FAMILIES["point"].env_id
-
-
-def task_slice(batched: sac.SAC, k: int) -> dict[str, torch.Tensor]:
-    """Agent k's weights from the batched model, laid out as a lone (K = 1) agent's."""
-    out = {}
-    for name, value in batched.state_dict().items():
-        if name.startswith("critic"):  # twin critics: member q*K + k
-            out[name] = value.view(2, batched.k, *value.shape[1:])[:, k]
-        elif name.startswith("actor.action_"):
-            out[name] = value
-        else:
-            out[name] = value[k:k + 1]
-    return out
+SHARED = ("actor.action_",)  # the action bounds are every agent's
 
 
 def random_buffer(k, n, obs_dim, act_dim, seed=0):
@@ -38,24 +23,13 @@ def test_agent_k_of_the_batched_model_updates_like_a_lone_agent():
     batched = sac.SAC(k, obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim), config)
     with torch.no_grad():  # distinct temperatures, so a mix-up between tasks would show
         batched.log_alpha.copy_(torch.tensor([-1.0, 0.0, 0.5]).view(3, 1, 1))
-    lones = []
-    for j in range(k):
-        lone = sac.SAC(1, obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim), config)
-        lone.load_state_dict(task_slice(batched, j))
-        lones.append(lone)
     buffer = random_buffer(k, 200, obs_dim, act_dim)
-    for _ in range(5):
-        batch = buffer.sample(config.batch_size)
-        losses = batched.update(batch)
-        for j, lone in enumerate(lones):
-            lone_losses = lone.update({key: value[j:j + 1] for key, value in batch.items()})
-            torch.testing.assert_close(lone_losses["q_loss"], losses["q_loss"][j:j + 1])
-    for j, lone in enumerate(lones):
-        for name, value in task_slice(batched, j).items():
-            torch.testing.assert_close(lone.state_dict()[name], value, rtol=1e-5, atol=1e-6, msg=name)
+    assert_updates_like_lone_agents(
+        batched, lambda: sac.SAC(1, obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim), config),
+        lambda: buffer.sample(config.batch_size), 5, SHARED)
     # and the agents did move
-    assert not torch.allclose(task_slice(batched, 0)["actor.net.0.weight"],
-                              task_slice(batched, 1)["actor.net.0.weight"])
+    assert not torch.allclose(task_slice(batched, 0, SHARED)["actor.net.0.weight"],
+                              task_slice(batched, 1, SHARED)["actor.net.0.weight"])
 
 
 def test_bf16_updates_stay_close_to_fp32_with_the_critics_output_in_fp32():
@@ -81,6 +55,7 @@ def test_bf16_updates_stay_close_to_fp32_with_the_critics_output_in_fp32():
 def test_terminations_stop_bootstrapping_and_truncations_do_not():
     config = replace(sac.SACConfig(), hidden=16, batch_size=8, gamma=0.5)
     agent = sac.SAC(1, 2, 1, -np.ones(1), np.ones(1), config)
+    truncated, unflagged = copy.deepcopy(agent), copy.deepcopy(agent)
     buffer = random_buffer(1, 8, 2, 1)
     batch = buffer.sample(8)
     batch["terminations"] = torch.ones_like(batch["terminations"])
@@ -88,6 +63,12 @@ def test_terminations_stop_bootstrapping_and_truncations_do_not():
     q = agent.critic(batch["obs"], batch["actions"])
     expected = (q - 3.0).pow(2).mean(dim=(2, 3)).sum(0)  # no bootstrap at all
     torch.testing.assert_close(agent.update(batch)["q_loss"], expected.detach())
+    # a truncation alone bootstraps: the same loss as with no flag at all, not the terminal one
+    zeros, ones = torch.zeros_like(batch["terminations"]), torch.ones_like(batch["terminations"])
+    truncated_loss = truncated.update({**batch, "terminations": zeros, "truncations": ones})["q_loss"]
+    torch.testing.assert_close(truncated_loss, unflagged.update({**batch, "terminations": zeros,
+                                                                  "truncations": zeros})["q_loss"])
+    assert not torch.allclose(truncated_loss, expected.detach())
 
 
 def collect_point(k, steps, learning_starts, seed=0, **overrides):
@@ -130,6 +111,7 @@ def test_terminal_steps_of_hopper_are_stored_as_terminations():
         assert not np.allclose(batch["obs"][t + 1], batch["next_obs"][t])
 
 
+@pytest.mark.slow
 def test_sac_beats_random_on_the_toy():
     agent, _, curve = collect_point(k=1, steps=2500, learning_starts=300, hidden=64, batch_size=128)
     env = envs.FAMILIES["point"].make(0.0)
@@ -175,9 +157,7 @@ def test_agent_weights_roundtrip_and_damaged_file(tmp_path):
 
 
 def test_sac_runs_copied_alone(tmp_path):
-    (tmp_path / "sac.py").write_text((ROOT / "sac.py").read_text())
-    run = lambda *args: subprocess.run([sys.executable, "sac.py", *args], cwd=tmp_path,  # noqa: E731
-                                       capture_output=True, text=True, timeout=300)
+    run = lambda *args: run_alone(tmp_path, ("sac.py",), "sac.py", *args)  # noqa: E731
     result = run("--help")
     assert result.returncode == 0 and "--update-ratio" in result.stdout
     result = run("--env-id", "Pendulum-v1", "--total-steps", "300", "--learning-starts", "200",

@@ -1,9 +1,10 @@
 from dataclasses import replace
 
 import numpy as np
+import pytest
 import torch
 import torch.nn as nn
-from helpers import random_walks
+from helpers import random_batches, random_walks, run_alone
 
 import sac
 import tiMe
@@ -38,6 +39,7 @@ def test_embedding_is_zero_at_the_start_of_each_episode():
     assert agent.act(obs).shape == (3, 2)
 
 
+@pytest.mark.slow
 def test_super_q_uses_the_context_to_match_each_teacher():
     torch.manual_seed(0)
     goals = [0.0, np.pi / 2, np.pi]
@@ -94,3 +96,19 @@ def test_model_file_roundtrip_and_damaged_file(tmp_path):
         assert "not a readable" in str(e)
     else:
         raise AssertionError("a truncated file was accepted")
+
+
+def test_time_runs_copied_alone_with_sac_and_bcq(tmp_path):
+    files = ("tiMe.py", "sac.py", "bcq.py")
+    result = run_alone(tmp_path, files, "-c", "import tiMe; print(tiMe.__file__)")
+    assert result.returncode == 0 and result.stdout.strip() == str(tmp_path / "tiMe.py"), result.stderr
+    result = run_alone(tmp_path, files, "tiMe.py", "--help")
+    assert result.returncode == 0 and "--teachers" in result.stdout, result.stderr
+    with open(tmp_path / "b.npz", "wb") as f:  # Pendulum-sized: obs 3, act 1
+        np.savez(f, **random_batches(1, 100, 3, 1)[0])
+    result = run_alone(tmp_path, files, "sac.py", "--buffers", "b.npz", "--updates", "20", "--hidden", "16",
+                       "--batch-size", "32", "--out", "t")
+    assert result.returncode == 0, result.stderr
+    result = run_alone(tmp_path, files, "tiMe.py", "b.npz", "--teachers", "t/sac.safetensors", "--updates", "20",
+                       "--max-action", "2", "--out", "m.safetensors")
+    assert result.returncode == 0 and (tmp_path / "m.safetensors").exists(), result.stderr
