@@ -1,7 +1,8 @@
-"""Tables and figures from a run folder's files (only ``cli.py`` imports this).
+"""Tables and figures from a run folder's files; imports nothing from the project.
 
 Reads ``eval/results.json``, ``eval/trajectories.npz``, ``eval/embeddings.npz`` and ``curves/`` and
-writes PNGs to ``plots/``. Nothing here trains or acts: a report can be redrawn from the files alone.
+writes PNGs to ``plots/``; the results tables are Rich tables for ``cli.py`` to print. Nothing here
+trains or acts: a report can be redrawn from the files alone. A damaged file raises ValueError.
 """
 
 from __future__ import annotations
@@ -16,6 +17,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from rich import box  # noqa: E402
+from rich.table import Table  # noqa: E402
 
 METHOD_ORDER = ["tiMe", "teacher", "oracle", "batch_sac", "bcq_merged", "random"]
 
@@ -56,20 +59,37 @@ def normalized_score(value: float, random: float, reference: float) -> float | N
 def score_rows(run: Path) -> list[dict]:
     """One row per (method, task) with its normalized score. The reference is the oracle (SAC
     from scratch on that task, DESIGN.md) where the run has one, else the task's own teacher;
-    sweep tasks have neither and get no score."""
+    sweep tasks have neither and get no score. ``vs_teachers`` is the score against the teachers'
+    return at that task (``teacher_references``), on every task inside the train tasks' span."""
     records = load_results(run)
     by_key = {(r["method"], round(r["task"], 9)): r for r in records}
+    teachers = teacher_references(records)
     rows = []
     for record in records:
         key = round(record["task"], 9)
         random = by_key.get(("random", key))
         reference = by_key.get(("oracle", key)) or by_key.get(("teacher", key))
-        score = None
+        score = vs_teachers = None
         if random and reference:
             score = normalized_score(record["return_mean"], random["return_mean"], reference["return_mean"])
-        rows.append({**record, "normalized": score, "reference": reference["method"] if reference else None})
+        if random and key in teachers:
+            vs_teachers = normalized_score(record["return_mean"], random["return_mean"], teachers[key])
+        rows.append({**record, "normalized": score, "reference": reference["method"] if reference else None,
+                     "vs_teachers": vs_teachers})
     rank = {m: i for i, m in enumerate(METHOD_ORDER)}
     return sorted(rows, key=lambda r: (rank.get(r["method"], len(rank)), r["task"]))
+
+
+def teacher_references(records: list[dict]) -> dict[float, float]:
+    """Teacher return at every evaluated task: its own on a train task, linear between the
+    neighbouring train tasks' elsewhere (so a sweep task has a reference, and a weak oracle cannot
+    hide a weak tiMe); none outside the train tasks' span."""
+    train = sorted((r["task"], r["return_mean"]) for r in records if r["method"] == "teacher")
+    if not train:
+        return {}
+    xs, ys = np.array([t for t, _ in train]), np.array([v for _, v in train])
+    return {round(r["task"], 9): float(np.interp(r["task"], xs, ys)) for r in records
+            if xs[0] - 1e-9 <= r["task"] <= xs[-1] + 1e-9}
 
 
 def save(fig, path: Path) -> Path:
@@ -179,6 +199,79 @@ def seed_scores(runs: list[Path], tasks: list[float]) -> dict[str, dict[float, l
     return dict(sorted(scores.items(), key=lambda item: rank.get(item[0], len(rank))))
 
 
+NORMALIZED = ("normalized = (R - R_random) / (R_reference - R_random); vs teachers: the reference is the "
+              "teachers' return, interpolated between neighbouring train tasks")
+
+
+def split_mean(rows: list[dict], split: str) -> float | None:
+    """The mean score against the teachers over one split's tasks (None if none has one)."""
+    scores = [r["vs_teachers"] for r in rows if r["split"] == split and r["vs_teachers"] is not None]
+    return float(np.mean(scores)) if scores else None
+
+
+def results_table(run: Path, config: dict) -> Table:
+    """Per method: return (normalized) on each test task, the mean normalized score over them, and
+    the mean return over the train tasks and over the unseen sweep."""
+    rows = score_rows(run)
+    references = {row["reference"] for row in rows if row["split"] != "sweep" and row["reference"]}
+    table = Table(title=f"zero-shot returns: {run.name}", box=box.SIMPLE_HEAD,
+                  caption=f"return (normalized); {NORMALIZED}, reference: "
+                          f"{' or '.join(sorted(references)) or 'none yet'}")
+    table.add_column("method")
+    for task in config["test_tasks"]:
+        table.add_column(f"test {task:.4g}", justify="right")
+    for column in ("test normalized", "train return", "sweep return", "train vs teachers", "sweep vs teachers"):
+        table.add_column(column, justify="right")
+    for method in dict.fromkeys(r["method"] for r in rows):  # score_rows gives the report's order
+        mine = [r for r in rows if r["method"] == method]
+        cells, scores = [], []
+        for task in config["test_tasks"]:
+            row = next((r for r in mine if np.isclose(r["task"], task)), None)
+            if row is None:
+                cells.append("")
+            elif row["normalized"] is None:
+                cells.append(f"{row['return_mean']:.1f}")
+            else:
+                scores.append(row["normalized"])
+                cells.append(f"{row['return_mean']:.1f} ({row['normalized']:.2f})")
+        means = [np.mean([r["return_mean"] for r in mine if r["split"] == split]) if
+                 any(r["split"] == split for r in mine) else None for split in ("train", "sweep")]
+        versus = [split_mean(mine, split) for split in ("train", "sweep")]
+        table.add_row(method, *cells, f"{np.mean(scores):.2f}" if scores else "",
+                      *("" if m is None else f"{m:.1f}" for m in means),
+                      *("" if v is None else f"{v:.2f}" for v in versus))
+    return table
+
+
+def seed_table(runs: list[Path], config: dict) -> Table:
+    """Normalized score per method and test task, mean ± std over the given runs (seeds) of the
+    family of ``config`` (one of theirs)."""
+    tasks = config["test_tasks"]
+    scores = seed_scores(runs, tasks)
+    table = Table(title=f"normalized zero-shot score over {len(runs)} runs ({config['family']})",
+                  box=box.SIMPLE_HEAD, caption=f"mean ± std over runs; {NORMALIZED}")
+    table.add_column("method")
+    for task in tasks:
+        table.add_column(f"test {task:.4g}", justify="right")
+    table.add_column("train vs teachers", justify="right")
+    table.add_column("sweep vs teachers", justify="right")
+    table.add_column("runs", justify="right")
+    versus: dict[tuple[str, str], list[float]] = {}
+    for run in runs:
+        rows = score_rows(run)
+        for method in scores:
+            for split in ("train", "sweep"):
+                value = split_mean([r for r in rows if r["method"] == method], split)
+                if value is not None:
+                    versus.setdefault((method, split), []).append(value)
+    spread = lambda v: f"{np.mean(v):.2f} ± {np.std(v):.2f}" if v else ""  # noqa: E731
+    for method, per_task in scores.items():
+        cells = [spread(per_task.get(t)) for t in tasks]
+        table.add_row(method, *cells, *(spread(versus.get((method, split))) for split in ("train", "sweep")),
+                      str(max(len(v) for v in per_task.values())))
+    return table
+
+
 def plot_oracle_curves(run: Path, out: Path) -> Path | None:
     """Figure 3: the oracle's return against its env steps on each test task, the zero-shot
     returns of tiMe and the baselines as horizontal lines (they spend no steps on that task)."""
@@ -254,9 +347,118 @@ def plot_embedding(run: Path, out: Path) -> Path | None:
     return save(fig, out / "embedding.png")
 
 
+def plot_distill_losses(run: Path, out: Path) -> Path | None:
+    """Each loss term of Algorithm 1 over the distillation's updates (log scale), from
+    curves/distill.csv, with the learning rate on a second axis."""
+    path = run / "curves" / "distill.csv"
+    if not path.exists():
+        return None
+    header = path.read_text().splitlines()[0].split(",")
+    data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for i, name in enumerate(header):
+        if name not in ("update", "lr", "ups"):
+            ax.plot(data[:, 0], data[:, i], label=name)
+    ax.set_yscale("log")
+    ax.set_xlabel("distillation update")
+    ax.set_ylabel("loss term (standardised units), mean since the last point")
+    if "lr" in header:
+        twin = ax.twinx()
+        twin.plot(data[:, 0], data[:, header.index("lr")], "k:", lw=1)
+        twin.set_ylabel("learning rate (dotted)")
+    ax.legend(fontsize=8)
+    ax.set_title(f"tiMe distillation ({run.name})")
+    return save(fig, out / "distill_losses.png")
+
+
 def make_plots(run: Path) -> list[Path]:
     out = run / "plots"
     out.mkdir(exist_ok=True)
     drawn = [plot(run, out) for plot in (plot_returns, plot_oracle_curves, plot_velocity_sweep, plot_embedding,
-                                         plot_sac_curves, plot_trajectories, plot_batch_sac_value)]
+                                         plot_sac_curves, plot_trajectories, plot_batch_sac_value,
+                                         plot_distill_losses)]
     return [p for p in drawn if p is not None]
+
+
+def load_json(run: Path, name: str) -> dict | None:
+    """A JSON file of the run (None if absent); ValueError if it is damaged."""
+    path = run / name
+    if not path.exists():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{path}: not a readable JSON file ({e})") from None
+
+
+def evaluation_probe_r2(run: Path, fidelity: dict) -> dict[str, float]:
+    """The fidelity file's linear probe (embedding -> task value, fitted on buffer contexts) applied
+    to the embeddings tiMe acted on during evaluation: R² on the train tasks and on the unseen ones."""
+    logged = load_eval_arrays(run, "embeddings", ("tasks", "task_index", "embeddings"))
+    if not logged or "probe" not in fidelity:
+        return {}
+    config = json.loads((run / "config.json").read_text())
+    probe = fidelity["probe"]
+    truth = logged["tasks"][logged["task_index"]]
+    predicted = logged["embeddings"] @ np.asarray(probe["weights"]) + probe["bias"]
+    seen = np.isclose(truth[:, None], np.asarray(config["train_tasks"])[None]).any(1)
+    return {name: r_squared(predicted[mask], truth[mask]) for name, mask in (("train", seen), ("unseen", ~seen))
+            if mask.sum() > 1}
+
+
+def r_squared(predicted: np.ndarray, targets: np.ndarray) -> float:
+    total = ((targets - targets.mean()) ** 2).sum()
+    return float(1 - ((targets - predicted) ** 2).sum() / total) if total > 0 else float("nan")
+
+
+FIDELITY_COLUMNS = [
+    ("q_agreement", "Q_S picks Q_j's action", "{:.2f}"),
+    ("q_regret", "Q_j lost by Q_S's pick (spreads)", "{:.2f}"),
+    ("q_ranking_error", "Q_S ranking error (spreads)", "{:.2f}"),
+    ("q_agreement_empty_context", "same pick, zero embedding", "{:.2f}"),
+    ("generator_error", "|G_S - G_j|²", "{:.3g}"),
+    ("generator_teacher_to_average", "|G_j - mean G|²", "{:.3g}"),
+    ("perturbation_error", "|xi_S - xi_j|²", "{:.3g}"),
+    ("perturbation_size", "|xi_j|²", "{:.3g}"),
+]
+
+
+def fidelity_table(run: Path) -> Table | None:
+    """What the distillation kept of its teachers, on held-out transitions of the train MDPs."""
+    fidelity = load_json(run, "model/fidelity.json")
+    if fidelity is None:
+        return None
+    columns = [c for c in FIDELITY_COLUMNS if c[0] in fidelity["mean"]]
+    probe = evaluation_probe_r2(run, fidelity)
+    caption = (f"held-out transitions, {fidelity['states_per_task']} states per MDP, {fidelity['candidates']} "
+               f"candidates; embedding -> task linear probe R²: buffer contexts "
+               f"{fidelity['probe']['r2_buffer']:.3f}"
+               + "".join(f", evaluation {name} {value:.3f}" for name, value in probe.items()))
+    table = Table(title=f"what tiMe kept of its teachers: {run.name}", box=box.SIMPLE_HEAD, caption=caption)
+    table.add_column("train task", justify="right")
+    for _, title, _ in columns:
+        table.add_column(title, justify="right")
+    rows = fidelity["per_task"]
+    if len(rows) > 8:  # 29 MDPs: every few, and the mean
+        rows = rows[:: max(1, len(rows) // 6)]
+    for row in rows:
+        table.add_row(f"{row['task']:.4g}", *(fmt.format(row[key]) for key, _, fmt in columns))
+    table.add_row("mean", *(fmt.format(fidelity["mean"][key]) for key, _, fmt in columns), style="bold")
+    return table
+
+
+def diagnosis_table(run: Path) -> Table | None:
+    """Which part of tiMe loses the return: rollouts on the train tasks with parts swapped."""
+    diagnosis = load_json(run, "eval/diagnosis.json")
+    if diagnosis is None:
+        return None
+    table = Table(title=f"diagnosis on the {len(diagnosis['tasks'])} train tasks: {run.name}", box=box.SIMPLE_HEAD,
+                  caption="vs teacher = (R - R_random) / (R_teacher - R_random) per task, then the mean")
+    for column in ("policy", "candidates from", "ranked by", "embedding", "train return", "vs teacher",
+                   "velocity"):
+        table.add_column(column, justify="left" if column in ("policy", "candidates from", "ranked by",
+                                                              "embedding") else "right")
+    for row in diagnosis["rows"]:
+        table.add_row(row["policy"], row["proposer"], row["ranker"], row["embedding"], f"{row['return_mean']:.1f}",
+                      f"{row['vs_teacher']:.2f}", f"{row['mean_velocity']:.2f}" if "mean_velocity" in row else "")
+    return table

@@ -50,9 +50,9 @@ def main() -> None:
         seed = run.seed("distill")
         train, held_out = tiMe.split_holdout(batches, config.holdout_fraction, seed)
         start = time.perf_counter()
-        curve = []
+        curve: list[dict] = []
         model = tiMe.train(train, teachers, max_action, config, seed, "cpu",
-                           lambda update, info: curve.append({"update": update, **info}))
+                           lambda update, info, curve=curve: curve.append({"update": update, **info}))
         wall = time.perf_counter() - start
         kept = tiMe.fidelity(model, teachers, held_out, train, run.config["train_tasks"], seed)
         diagnosis = pipeline.diagnosis(run, model, teachers, train, pipeline.PrintProgress(lambda _: None),

@@ -5,22 +5,9 @@ import shutil
 
 import numpy as np
 import pytest
-from typer.testing import CliRunner
+from helpers import assert_bad_input, invoke
 
-import cli
-
-runner = CliRunner()
-
-
-def invoke(*args):
-    return runner.invoke(cli.app, [str(a) for a in args])
-
-
-def assert_bad_input(result, fragment):
-    assert result.exit_code == 2, result.output
-    assert fragment in result.output, result.output
-    assert "Traceback" not in result.output
-    assert len(result.output.strip().splitlines()) == 1, result.output
+import pipeline
 
 
 @pytest.fixture(scope="module")
@@ -45,11 +32,12 @@ def test_run_point_smoke_writes_every_output(smoke_run):
     assert {r["split"] for r in records if r["task"] in (np.pi / 4, 3 * np.pi / 4)} == {"sweep"}
     assert sorted(r["task"] for r in records if r["method"] == "oracle") == pytest.approx([0, np.pi / 2, np.pi])
     assert all("value_estimate" in r for r in records if r["method"] == "batch_sac")
-    for name in ("returns", "trajectories", "batch_sac_value", "sac_curves", "oracle_curves", "embedding"):
+    for name in ("returns", "trajectories", "batch_sac_value", "sac_curves", "oracle_curves", "embedding",
+                 "distill_losses"):
         png = smoke_run / "plots" / f"{name}.png"
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     done = json.loads((smoke_run / "phases.json").read_text())
-    assert list(done) == ["collect", "extract", "distill", "oracle", "evaluate"]
+    assert list(done) == ["collect", "extract", "distill", "oracle", "evaluate", "diagnose"]
     assert not list(smoke_run.rglob("*.tmp"))
 
 
@@ -129,10 +117,16 @@ def test_bad_input_per_phase(smoke_run, tmp_path):
     assert_bad_input(invoke("extract", damaged), "task_02.npz: not a readable batch")
 
 
-def test_run_halfcheetah_smoke_with_bcq_teachers(tmp_path):
-    out = tmp_path / "hc"
+@pytest.fixture(scope="module")
+def halfcheetah_smoke(tmp_path_factory):
+    out = tmp_path_factory.mktemp("hc") / "hc"
     result = invoke("run", "halfcheetah", "--mdps", "4", "--preset", "smoke", "--out", out)
     assert result.exit_code == 0, result.output
+    return out, result.output
+
+
+def test_run_halfcheetah_smoke_with_bcq_teachers(halfcheetah_smoke):
+    out, _ = halfcheetah_smoke
     records = json.loads((out / "eval" / "results.json").read_text())
     test_tasks = {r["task"] for r in records if r["split"] == "test"}
     assert sorted(test_tasks) == pytest.approx([0.475, 1.075, 1.475])
@@ -164,3 +158,70 @@ def test_oracle_curve_format_and_evaluate_oracle_on_a_run_without_one(tmp_path):
     records = json.loads((out / "eval" / "results.json").read_text())
     assert sorted(r["task"] for r in records if r["method"] == "oracle") == pytest.approx(config["test_tasks"])
     assert "oracle" in json.loads((out / "phases.json").read_text())
+
+
+def test_a_run_from_before_the_seed_table_resumes_and_evaluates_as_before(smoke_run, tmp_path):
+    config = json.loads((smoke_run / "config.json").read_text())
+    assert config["seed_offsets"] == pipeline.SEED_OFFSETS  # a new run records the table
+    old = tmp_path / "old"
+    shutil.copytree(smoke_run, old)
+    del config["seed_offsets"]  # as runs written before it
+    (old / "config.json").write_text(json.dumps(config))
+    done = json.loads((old / "phases.json").read_text())
+    del done["evaluate"]
+    (old / "phases.json").write_text(json.dumps(done))
+    result = invoke("run", "point", "--preset", "smoke", "--out", old)
+    assert result.exit_code == 0, result.output
+    assert (old / "eval" / "results.json").read_bytes() == (smoke_run / "eval" / "results.json").read_bytes()
+
+
+def test_a_script_drives_a_phase_with_plain_progress_lines(tmp_path):
+    lines = []
+    run = pipeline.Run.prepare("point", None, "smoke", 0, "cpu", tmp_path / "script")
+    pipeline.collect(run, pipeline.PrintProgress(lines.append))
+    assert any(line.startswith("collect (SAC): 600/600 ") for line in lines), lines
+    assert "collect" in run.done() and (run.path / "buffers" / "task_02.npz").exists()
+    pipeline.collect(run, pipeline.PrintProgress(lines.append))
+    assert lines[-1] == f"collect: already done in {run.path}"
+
+
+def test_distill_writes_each_loss_curve_and_what_it_kept_of_the_teachers(smoke_run, halfcheetah_smoke):
+    for run, heads in ((smoke_run, []), (halfcheetah_smoke[0], ["generator", "perturbation"])):
+        config = json.loads((run / "config.json").read_text())
+        lines = (run / "curves" / "distill.csv").read_text().splitlines()
+        assert lines[0].split(",") == ["update", "ups", "lr", "q", "next_obs", "reward", *heads]
+        curve = np.loadtxt(lines[1:], delimiter=",", ndmin=2)
+        updates = config["phases"]["distill"]["updates"]
+        assert curve[:, 0].tolist() == list(range(updates // 20, updates + 1, updates // 20))
+        assert np.isfinite(curve).all() and (curve[:, 3:] >= 0).all()
+        kept = json.loads((run / "model" / "fidelity.json").read_text())
+        assert [row["task"] for row in kept["per_task"]] == pytest.approx(config["train_tasks"])
+        keys = {"q_agreement", "q_regret", "q_error", "q_ranking_error", "q_spread", "q_agreement_empty_context",
+                "q_buffer_rmse"} | ({"generator_error", "generator_error_to_average", "generator_teacher_to_average",
+                                     "perturbation_error", "perturbation_size"} if heads else set())
+        assert set(kept["mean"]) == keys
+        assert 0 <= kept["mean"]["q_agreement"] <= 1 and kept["mean"]["q_spread"] > 0
+        # 2% of each batch was held out of training, and the fidelity was measured there
+        sizes = [len(np.load(run / "buffers" / f"task_{k:02d}.npz")["rewards"]) for k in range(config["mdps"])]
+        assert kept["held_out_transitions"] == [round(0.02 * n) for n in sizes]
+        assert len(kept["probe"]["weights"]) == config["phases"]["distill"]["embedding_dim"]
+
+
+def test_diagnose_swaps_tiMe_s_parts_for_the_teachers(halfcheetah_smoke, tmp_path):
+    out, output = halfcheetah_smoke
+    assert "diagnosis on the 4 train tasks" in output and "what tiMe kept of its teachers" in output
+    diagnosis = json.loads((out / "eval" / "diagnosis.json").read_text())
+    policies = [row["policy"] for row in diagnosis["rows"]]
+    assert policies == ["teacher", "teacher's candidates, Q_S", "tiMe's candidates, Q_j", "tiMe, buffer embedding",
+                        "tiMe as tested", "random"]
+    rows = {row["policy"]: row for row in diagnosis["rows"]}
+    assert rows["teacher"]["vs_teacher"] == pytest.approx(1.0) and rows["random"]["vs_teacher"] == pytest.approx(0.0)
+    assert all(len(row["returns"]) == 4 and "mean_velocity" in row for row in diagnosis["rows"])
+    again = invoke("diagnose", out, "--episodes", "1")
+    assert again.exit_code == 0, again.output
+    assert "tiMe's candidates, Q_j" in again.output
+    fresh = tmp_path / "fresh"
+    shutil.copytree(out, fresh)
+    (fresh / "phases.json").write_text(json.dumps({"collect": {"wall_s": 1}, "extract": {"wall_s": 1}}))
+    assert_bad_input(invoke("diagnose", fresh), "run `bmrl distill")
+    assert_bad_input(invoke("diagnose", out, "--episodes", "0"), "at least 1")
