@@ -134,8 +134,8 @@ PRESETS: dict[str, dict[str, dict]] = {
 
 def phase_settings(preset: str, family: str, precision: str = "fp32") -> dict:
     """Every setting of every phase, as stored in a run's config.json. ``precision`` applies to the
-    SAC and BCQ updates (collect, extract, oracle); tiMe's distillation, a small share of a run,
-    stays float32."""
+    SAC and BCQ updates (collect, extract, oracle) and to tiMe's heads (their output layers stay
+    float32: see ``tiMe.head``)."""
     p = PRESETS[preset][family]
     sac_config = replace(sac.SACConfig(), precision=precision)
     if family == "point":  # the toy's phase 1 is Batch SAC per MDP (paper section 5.1)
@@ -147,7 +147,7 @@ def phase_settings(preset: str, family: str, precision: str = "fp32") -> dict:
         "collect": asdict(replace(sac_config, **p["collect"])),
         "extract": {"teacher": teacher, "batch_sac": {
             "updates": p["batch_sac_updates"], "sac": asdict(replace(sac_config, **p["batch_sac"]))}},
-        "distill": asdict(replace(tiMe.TiMeConfig(), **p["distill"])),
+        "distill": asdict(replace(tiMe.TiMeConfig(precision=precision), **p["distill"])),
         "evaluate": {"episodes": p["episodes"]},
     }
 
@@ -758,13 +758,12 @@ def diagnosis(run: Run, model: tiMe.TiMe, teachers: tiMe.Teachers, batches: list
         results[name] = tiMe.run_episodes(policy, config["env_id"], env_kwargs, episodes, seed)
         progress.advance(bar)
     teacher, random = (results[name]["returns"].mean(1) for name in ("teacher", "random"))
-    gap = teacher - random
+    gap = np.where(teacher - random > 1e-9, teacher - random, np.nan)  # a task whose teacher is no better: no score
     table = []
     for name, (proposer, ranker, embedding, _) in policies.items():
         returns = results[name]["returns"].mean(1)
         row = {"policy": name, "proposer": proposer, "ranker": ranker, "embedding": embedding,
-               "return_mean": float(returns.mean()),
-               "vs_teacher": float(np.mean(np.where(gap > 1e-9, (returns - random) / np.maximum(gap, 1e-9), np.nan))),
+               "return_mean": float(returns.mean()), "vs_teacher": float(np.nanmean((returns - random) / gap)),
                "returns": returns.tolist()}
         if "mean_velocity" in results[name]:
             row["mean_velocity"] = float(results[name]["mean_velocity"].mean())

@@ -365,6 +365,7 @@ def plot_distill_losses(run: Path, out: Path) -> Path | None:
     if "lr" in header:
         twin = ax.twinx()
         twin.plot(data[:, 0], data[:, header.index("lr")], "k:", lw=1)
+        twin.set_ylim(0, 1.1 * data[:, header.index("lr")].max())
         twin.set_ylabel("learning rate (dotted)")
     ax.legend(fontsize=8)
     ax.set_title(f"tiMe distillation ({run.name})")

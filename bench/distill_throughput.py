@@ -53,6 +53,7 @@ def baseline_module(revision: str):
     path.write_text(source)
     spec = importlib.util.spec_from_file_location("tiMe_baseline", path)
     module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up there
     spec.loader.exec_module(module)
     return module
 
@@ -68,7 +69,9 @@ def random_batches(size: dict, seed: int = 0) -> list[dict[str, np.ndarray]]:
             for _ in range(size["k"])]
 
 
-def teachers_and_config(family: str, module, precision: str):
+def teachers_and_config(family: str, module, precision: str, comparable: bool = True):
+    """Random teachers and the default preset's distillation settings; ``comparable`` turns off what
+    the baseline revision cannot do (the ranking loss), so both sides do the same arithmetic."""
     settings = pipeline.phase_settings("default", family)
     size = SIZES[family]
     torch.manual_seed(0)
@@ -84,6 +87,8 @@ def teachers_and_config(family: str, module, precision: str):
         distill.pop("precision", None)
     else:
         distill["precision"] = precision
+    if comparable:
+        distill["ranking_loss"] = False
     known = module.TiMeConfig.__dataclass_fields__
     return module.Teachers(agent), module.TiMeConfig(**{k: v for k, v in distill.items() if k in known})
 
@@ -109,7 +114,7 @@ def profile_update(family: str, precision: str, repeats: int = 50) -> dict[str, 
     sampler = tiMe.ContextSampler(batches)
     model = tiMe.TiMe(size["obs"], size["act"], 1.0, config, teachers.is_bcq,
                       teachers.agent.generator.latent_dim if teachers.is_bcq else 0)
-    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, fused=True)
 
     def clock(fn) -> float:
         for _ in range(5):
@@ -143,8 +148,11 @@ def profile_update(family: str, precision: str, repeats: int = 50) -> dict[str, 
         heads["xi_S"] = lambda m: model.perturbation(obs, actions, m).sum()
     embedding = model.embed(context).detach().requires_grad_(True)
     for name, head in heads.items():
-        out[f"{name} forward"] = clock(lambda head=head: head(embedding).sum())
-        out[f"{name} backward"] = clock(lambda head=head: head(embedding).sum().backward()) - out[f"{name} forward"]
+        def forward(head=head):
+            with model.autocast():
+                return head(embedding).sum()
+        out[f"{name} forward"] = clock(forward)
+        out[f"{name} backward"] = clock(lambda forward=forward: forward().backward()) - out[f"{name} forward"]
 
     def whole_step():
         terms = tiMe.loss_terms(model, teachers, sampler.sample(config.batch_per_task, config.context_size))
