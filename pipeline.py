@@ -213,10 +213,10 @@ class PrintProgress:
         self.write(text)
 
 
-def rate(progress: Progress, bar, unit: str = "updates/s") -> Callable[[int, dict], None]:
-    """An algorithm file's progress callback that moves ``bar`` and shows the rate."""
+def rate(progress: Progress, bar) -> Callable[[int, dict], None]:
+    """An algorithm file's progress callback that moves ``bar`` and shows the updates/s."""
     def on_progress(step: int, info: dict) -> None:
-        progress.update(bar, step, f"{info['ups']:.0f} {unit}")
+        progress.update(bar, step, f"{info['ups']:.0f} updates/s")
     return on_progress
 
 

@@ -41,6 +41,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 import torch.nn as nn
+from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
 import bcq
@@ -248,8 +249,6 @@ class Teachers:
 
 def load_teachers(path: str | Path, device: str = "cpu") -> Teachers:
     """Teachers from a bcq.py or sac.py weights file (safetensors), whichever it is."""
-    from safetensors import safe_open
-
     try:
         with safe_open(str(path), framework="pt") as f:
             kind = "bcq" if "bcq" in (f.metadata() or {}) else "sac"
@@ -718,8 +717,6 @@ def save_model(model: TiMe, path: str | Path, metadata: dict | None = None) -> N
 
 def load_model(path: str | Path, device: str = "cpu") -> TiMe:
     """Rebuild a model saved by ``save_model``; a damaged file raises ValueError."""
-    from safetensors import safe_open
-
     try:
         with safe_open(str(path), framework="pt") as f:
             info = json.loads(f.metadata()["time"])
