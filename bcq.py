@@ -26,6 +26,7 @@ import argparse
 import json
 import math
 import os
+import tempfile
 import time
 import zipfile
 from collections.abc import Callable
@@ -37,7 +38,8 @@ import numpy as np
 import torch
 import torch.nn as nn
 from safetensors import safe_open
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file
+from safetensors.torch import save as safetensors_bytes
 
 BUFFER_KEYS = ("obs", "actions", "rewards", "next_obs", "terminations", "truncations")
 PRECISIONS = ("fp32", "bf16")
@@ -289,12 +291,23 @@ class BatchSampler:
 
 
 def load_batch(path: str | Path) -> dict[str, np.ndarray]:
-    """Read one MDP's batch; refuses pickled objects, missing keys, ragged or non-finite data."""
+    """Read one MDP's batch; refuses pickled objects, missing keys, ragged or non-finite data, and
+    arrays whose header claims more data than the file holds (before any of it is allocated)."""
     try:
-        with np.load(path, allow_pickle=False) as data:
-            missing = [key for key in BUFFER_KEYS if key not in data]
+        with zipfile.ZipFile(path) as archive:
+            missing = [key for key in BUFFER_KEYS if f"{key}.npy" not in archive.namelist()]
             if missing:
                 raise ValueError(f"missing arrays {missing}")
+            for key in BUFFER_KEYS:
+                info = archive.getinfo(f"{key}.npy")
+                with archive.open(info) as member:
+                    version = np.lib.format.read_magic(member)
+                    read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                                   else np.lib.format.read_array_header_2_0)
+                    shape, _, dtype = read_header(member)
+                    if math.prod(shape) * dtype.itemsize != info.file_size - member.tell():
+                        raise ValueError(f"{key} claims shape {shape} of {dtype}, which is not what the file holds")
+        with np.load(path, allow_pickle=False) as data:
             batch = {key: np.asarray(data[key], dtype=np.float32) for key in BUFFER_KEYS}
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
         raise ValueError(f"{path}: not a readable batch ({e})") from None
@@ -354,15 +367,41 @@ def evaluate(agent: BCQ, env_id: str, env_kwargs: list[dict], episodes: int, see
 # --------------------------------------------------------------------------- saving
 
 
+def write_atomic(path: str | Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` so that a reader sees the old file or the new one, never a part: a
+    temp file of a fresh name in the same folder (created exclusively, so no existing file or link
+    there is ever followed), then ``os.replace``. If the write fails (disk full, read-only), the
+    temp file is removed and the OSError names ``path``."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException as e:
+        Path(tmp).unlink(missing_ok=True)
+        if isinstance(e, OSError):
+            raise OSError(e.errno, e.strerror, str(path)) from None
+        raise
+
+
 def save_agent(agent: BCQ, path: str | Path, metadata: dict | None = None) -> None:
     """Weights as safetensors (atomic); the config and shapes travel in the file's metadata."""
     path = Path(path)
     info = {"k": agent.k, "obs_dim": agent.obs_dim, "act_dim": agent.act_dim,
             "max_action": agent.max_action, "config": asdict(agent.config), **(metadata or {})}
     tensors = {name: t.detach().cpu().contiguous() for name, t in agent.state_dict().items()}
-    tmp = path.with_name(path.name + ".tmp")
-    save_file(tensors, str(tmp), metadata={"bcq": json.dumps(info)})
-    os.replace(tmp, path)
+    write_atomic(path, safetensors_bytes(tensors, metadata={"bcq": json.dumps(info)}))
+
+
+def refuse_other_shapes(build: Callable[[], nn.Module], held: dict[str, tuple[int, ...]]) -> None:
+    """Build the networks that a weights file's metadata describes on torch's meta device, which
+    allocates nothing, and refuse the file unless they are exactly the tensors it holds: metadata
+    that asks for huge layers is refused before anything of that size exists."""
+    with torch.device("meta"):
+        wanted = {name: tuple(t.shape) for name, t in build().state_dict().items()}
+    if wanted != held:
+        raise ValueError("its metadata describes other networks than the tensors it holds")
 
 
 def load_agent(path: str | Path, device: str = "cpu") -> BCQ:
@@ -370,8 +409,11 @@ def load_agent(path: str | Path, device: str = "cpu") -> BCQ:
     try:
         with safe_open(str(path), framework="pt") as f:
             info = json.loads(f.metadata()["bcq"])
-        agent = BCQ(info["k"], info["obs_dim"], info["act_dim"], info["max_action"],
-                    BCQConfig(**info["config"]))
+            held = {name: tuple(f.get_slice(name).get_shape()) for name in f.keys()}
+        build = lambda: BCQ(info["k"], info["obs_dim"], info["act_dim"], info["max_action"],  # noqa: E731
+                            BCQConfig(**info["config"]))
+        refuse_other_shapes(build, held)
+        agent = build()
         agent.load_state_dict(load_file(str(path)))
     except Exception as e:  # safetensors, json and torch each raise their own kinds
         raise ValueError(f"{path}: not a readable BCQ weights file ({e})") from e

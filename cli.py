@@ -18,6 +18,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsed
 from rich.progress import Progress as RichBars
 from rich.table import Table
 
+import data
 import pipeline
 import report
 
@@ -35,11 +36,17 @@ def fail(message: str) -> None:
 
 @contextmanager
 def one_line_errors():
-    """A user mistake (pipeline.BadInput) becomes one line on stderr and exit status 2."""
+    """A user mistake or a failure to act on (pipeline.BadInput), or a file that cannot be written
+    outside a phase (a plot), becomes one line on stderr and exit status 2. The command's run folder
+    locks are given back at its end, also to commands that follow in the same process (tests)."""
     try:
         yield
     except pipeline.BadInput as e:
         fail(str(e))
+    except OSError as e:
+        fail(pipeline.cannot_write(e))
+    finally:
+        pipeline.release_locks()
 
 
 class RichProgress:
@@ -179,8 +186,7 @@ def evaluate(
     """Zero-shot evaluation: tiMe, each MDP's teacher, the oracle, the context-free baselines, random."""
     with one_line_errors():
         folder = pipeline.Run.open(run, device)
-        if episodes is not None and episodes < 1:
-            raise pipeline.BadInput(f"--episodes must be at least 1, got {episodes}")
+        pipeline.checked_episodes(episodes, folder.config)
         with RichProgress() as progress:
             if oracle:
                 pipeline.oracle(folder, progress)
@@ -201,8 +207,7 @@ def diagnose(
     teachers' (eval/diagnosis.json), and what the distillation kept of each teacher."""
     with one_line_errors():
         folder = pipeline.Run.open(run, device)
-        if episodes is not None and episodes < 1:
-            raise pipeline.BadInput(f"--episodes must be at least 1, got {episodes}")
+        pipeline.checked_episodes(episodes, folder.config)
         with RichProgress() as progress:
             pipeline.diagnose(folder, progress, again=True, episodes=episodes)
         for make in (report.diagnosis_table, report.fidelity_table):
@@ -253,6 +258,44 @@ def run(
     console.print("wall time: " + ", ".join(f"{p} {v['wall_s']:.0f} s" for p, v in walls.items()))
     for path in paths:
         console.print(f"wrote {path}")
+
+
+@app.command("import")
+def import_data(
+    sources: list[str] = typer.Argument(..., help="Minari dataset ids or folders (one MDP each), or folders of bmrl "
+                                        "buffer files (task_XX.npz) with a tasks.json"),
+    out: Path = typer.Option(..., "--out", help="the new run folder (must not hold files yet)"),
+    preset: str = PRESET, seed: int = SEED, device: str = DEVICE, precision: str = PRECISION,
+    root: Path = typer.Option(None, "--root", help="Minari root for dataset ids (default: MINARI_DATASETS_PATH, "
+                              "else ~/.minari/datasets)"),
+) -> None:
+    """Phase 0 from existing data: a run folder whose batches are imported, not collected."""
+    with one_line_errors():
+        with RichProgress() as progress:
+            folder = data.import_run(sources, out, preset, seed, device, precision, root, progress)
+        announce(folder)
+    config = folder.config
+    tasks = ", ".join(f"{t:.4g}" for t in config["train_tasks"])
+    console.print(f"imported {config['mdps']} MDPs of {config['family']} (tasks {tasks}); go on with: bmrl run "
+                  f"{config['family']} --mdps {config['mdps']} --preset {config['preset']} --seed {config['seed']} "
+                  f"--out {escape(str(out))}")
+
+
+@app.command()
+def export(
+    run: Path = typer.Argument(..., help="a run folder with buffers"),
+    minari: bool = typer.Option(False, "--minari", help="as Minari datasets bmrl/<family>/task_XX-v0 (HDF5)"),
+    root: Path = typer.Option(None, "--root", help="Minari root to write to (default: MINARI_DATASETS_PATH, "
+                              "else ~/.minari/datasets)"),
+) -> None:
+    """Write each MDP's batch of a run as a dataset of its episodes."""
+    with one_line_errors():
+        if not minari:
+            raise pipeline.BadInput("choose the format: --minari (the only one so far)")
+        with RichProgress() as progress:
+            ids = data.export_minari(run, root, progress)
+    for dataset_id in ids:
+        console.print(f"wrote {dataset_id}")
 
 
 if __name__ == "__main__":

@@ -7,14 +7,18 @@ or a notebook drives them as ``cli.py`` does, for instance with plain printed li
     for phase in pipeline.PHASES:
         phase(run, pipeline.PrintProgress())
 
-Every file is written atomically (``Run.write``: a temp file in the same folder, then
-``os.replace``), and a phase is marked done in ``phases.json`` only after all its outputs are in
-place, so re-running into the same folder continues from the first phase that is not done.
+Every file is written atomically (``sac.write_atomic``: a temp file of a fresh name in the same
+folder, then ``os.replace``), and a phase is marked done in ``phases.json`` only after all its
+outputs are in place, so re-running into the same folder continues from the first phase that is not
+done. One process at a time writes a run folder (``Run.lock``); a failed write, a damaged file of the
+folder's bookkeeping and a network that diverged each stop the command with one line.
 """
 
 from __future__ import annotations
 
+import fcntl
 import functools
+import io
 import json
 import os
 import platform
@@ -39,7 +43,14 @@ FAMILIES = envs.FAMILIES
 
 
 class BadInput(Exception):
-    """A user mistake: reported as one line with exit status 2."""
+    """A user mistake, or a failure the user must act on: reported as one line with exit status 2."""
+
+
+# Sizes a user cannot reach by accident, so that a typo fails at once instead of hanging on a
+# config of millions of tasks or a rollout that never ends.
+MAX_MDPS = 1024
+MAX_EPISODES = 1000
+MAX_TASKS = 1024
 
 
 # --------------------------------------------------------------------------- presets
@@ -213,9 +224,11 @@ class PrintProgress:
         self.write(text)
 
 
-def rate(progress: Progress, bar) -> Callable[[int, dict], None]:
-    """An algorithm file's progress callback that moves ``bar`` and shows the updates/s."""
+def rate(progress: Progress, bar, description: str) -> Callable[[int, dict], None]:
+    """An algorithm file's progress callback that moves ``bar``, shows the updates/s and stops the
+    training at the first loss that is not finite."""
     def on_progress(step: int, info: dict) -> None:
+        refuse_diverged_losses(description, step, info)
         progress.update(bar, step, f"{info['ups']:.0f} updates/s")
     return on_progress
 
@@ -263,15 +276,71 @@ def resolve_device(device: str) -> str:
     return device
 
 
+def read_json(path: Path, what: str, recover: str):
+    """A JSON file of the run's bookkeeping; a missing one is None, a damaged one BadInput that says
+    how to recover (never silently read as empty)."""
+    try:
+        return json.loads(path.read_bytes().decode())
+    except FileNotFoundError:
+        return None
+    except OSError as e:
+        raise BadInput(f"cannot read {path}: {e.strerror}") from None
+    except ValueError as e:  # not UTF-8, or not JSON
+        raise BadInput(f"{path} is damaged ({str(e).splitlines()[0]}): {what}; {recover}") from None
+
+
 def read_config(path: Path) -> dict:
     """The config of an existing run folder, or BadInput if the folder is not a bmrl run."""
-    try:
-        config = json.loads((path / "config.json").read_text())
-    except (OSError, json.JSONDecodeError):
-        raise BadInput(f"{path} is not a bmrl run folder (no readable config.json)") from None
+    config = read_json(path / "config.json", "it holds the run's settings",
+                       "restore it, or start the run again in a new folder")
+    if config is None:
+        raise BadInput(f"{path} is not a bmrl run folder (no config.json)")
     if not isinstance(config, dict) or config.get("bmrl_run") != 1:
         raise BadInput(f"{path} is not a bmrl run folder (config.json is not a bmrl run's)")
     return config
+
+
+def refuse_diverged(name: str, network: torch.nn.Module) -> None:
+    """A network with NaN or inf weights is never saved, marked done or evaluated."""
+    state = network.state_dict()
+    bad = [key for key, t in state.items() if t.is_floating_point() and not torch.isfinite(t).all()]
+    if bad:
+        raise BadInput(f"the {name} diverged: {len(bad)} of {len(state)} tensors hold NaN or inf ({bad[0]}, ...); "
+                       "nothing was saved. Check the batches for values far out of range")
+
+
+def refuse_diverged_losses(description: str, step: int, info: dict) -> None:
+    """The same refusal while training, at the first report of a non-finite loss."""
+    for key, value in info.items():
+        if not np.isfinite(value).all():
+            raise BadInput(f"{description}: {key} is NaN or inf by update {step}: the networks diverged, and "
+                           "nothing of this phase was saved. Check the batches for values far out of range")
+
+
+# A file under this bound in absolute value is within any env's sane range; past it, float32 data
+# loses the precision the networks need, and their updates diverge (a probe: 18 of 22 tensors).
+FAR_OUT_OF_RANGE = 1e6
+
+
+def out_of_range(batch: dict[str, np.ndarray], max_action: float) -> list[str]:
+    """What in one batch lies outside the env's action bound or far out of any sane range."""
+    found = []
+    if np.abs(batch["actions"]).max() > max_action * (1 + 1e-5):
+        found.append(f"actions beyond the env's bound {max_action:g}")
+    for key in ("obs", "next_obs", "rewards"):
+        if np.abs(batch[key]).max() > FAR_OUT_OF_RANGE:
+            found.append(f"{key} beyond ±{FAR_OUT_OF_RANGE:g}")
+    return found
+
+
+# The run folders this process holds the lock of: each its lock file's descriptor. A lock is taken
+# once per process and given back by ``release_locks`` or when the process ends.
+_LOCKS: dict[Path, int] = {}
+
+
+def release_locks() -> None:
+    while _LOCKS:
+        os.close(_LOCKS.popitem()[1])
 
 
 def checked(read, *args):
@@ -290,16 +359,19 @@ class Run:
 
     @classmethod
     def prepare(cls, family: str, mdps: int | None, preset: str, seed: int, device: str,
-                out: Path | None, precision: str = "auto") -> Run:
-        """Validate the request and create (or reopen, for a resume) the run folder and its config."""
+                out: Path | None, precision: str = "auto", train_tasks: list[float] | None = None,
+                extra: dict | None = None) -> Run:
+        """Validate the request and create (or reopen, for a resume) the run folder and its config.
+        ``train_tasks`` (default: the family's N evenly spaced) and ``extra`` keys of the config are
+        for data that comes from elsewhere (``data.py``)."""
         if family not in FAMILIES:
             raise BadInput(f"unknown family {family!r}; choose one of {', '.join(FAMILIES)}")
         if preset not in PRESETS:
             raise BadInput(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
         fam = FAMILIES[family]
         n = fam.default_mdps if mdps is None else mdps
-        if n < 1:
-            raise BadInput(f"--mdps must be at least 1, got {n}")
+        if not 1 <= n <= MAX_MDPS:
+            raise BadInput(f"--mdps must be in [1, {MAX_MDPS}], got {n}")
         if not 0 <= seed < 2**31:  # phases add offsets to the seed; numpy takes 0 .. 2**32 - 1
             raise BadInput(f"--seed must be in [0, 2**31), got {seed}")
         device = resolve_device(device)
@@ -309,13 +381,15 @@ class Run:
             out = Path("runs") / f"{family}-n{n}-s{seed}-{stamp}"
         config = {
             "bmrl_run": 1, "family": family, "env_id": fam.env_id, "parameter": fam.parameter,
-            "mdps": n, "train_tasks": fam.train_tasks(n), "test_tasks": list(fam.test_tasks),
+            "mdps": n, "train_tasks": fam.train_tasks(n) if train_tasks is None else train_tasks,
+            "test_tasks": list(fam.test_tasks),
             "preset": preset, "seed": seed, "seed_offsets": SEED_OFFSETS, "precision": precision,
             "device": device, "versions": versions(), "phases": phase_settings(preset, family, precision),
+            **(extra or {}),
         }
         if out.exists() and not out.is_dir():
             raise BadInput(f"--out {out} exists and is not a folder")
-        if out.is_dir() and any(out.iterdir()):
+        if out.is_dir() and any(p.name != ".lock" for p in out.iterdir()):  # a lock alone: nothing was written
             existing = {"precision": "fp32", **read_config(out)}  # runs from before --precision are fp32
             if requested == "auto":  # resuming with the default keeps the run's own precision
                 config["precision"] = existing["precision"]
@@ -323,13 +397,17 @@ class Run:
             if any(existing.get(key) != config[key] for key in keys):
                 held = ", ".join(f"{key}={existing.get(key)}" for key in keys)
                 raise BadInput(f"--out {out} holds another run ({held}); choose another folder")
-            return cls(out, {**existing, "device": device})  # a resumed run uses this machine's device
+            run = cls(out, {**existing, "device": device})  # a resumed run uses this machine's device
+            run.lock()
+            run.done()  # a damaged phases.json stops the resume here, before anything is redone
+            return run
         run = cls(out, config)
         try:
             out.mkdir(parents=True, exist_ok=True)
-            run.write("config.json", config)
         except OSError as e:
             raise BadInput(f"cannot write the run folder {out}: {e.strerror or e}") from None
+        run.lock()
+        run.write("config.json", config)
         return run
 
     @classmethod
@@ -344,7 +422,32 @@ class Run:
             raise BadInput(f"{path}/config.json lacks {', '.join(missing)}")
         if config["family"] not in FAMILIES:
             raise BadInput(f"{path}: unknown family {config['family']!r} in config.json")
-        return cls(path, {**config, "device": resolve_device(device)})
+        run = cls(path, {**config, "device": resolve_device(device)})
+        run.lock()
+        run.done()
+        return run
+
+    def lock(self) -> None:
+        """Make this process the folder's one writer: an exclusive ``flock`` on RUN/.lock, which holds
+        the holder's PID. The kernel drops the lock when its process dies, so a killed run's folder
+        is taken over by the next command with no stale lock to clear."""
+        key = self.path.resolve()
+        if key in _LOCKS:
+            return
+        try:
+            fd = os.open(self.path / ".lock", os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
+        except OSError as e:
+            raise BadInput(f"cannot write the run folder {self.path}: {e.strerror}") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+            os.close(fd)
+            raise BadInput(f"{self.path} is in use by another bmrl process (pid {holder}); wait for it to end "
+                           "or stop it") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        _LOCKS[key] = fd
 
     def seed(self, name: str) -> int:
         """The seed of one part of the run: the run's seed plus that part's offset."""
@@ -355,30 +458,39 @@ class Run:
         return self.path / name
 
     def write(self, name: str, data) -> None:
-        """Write a file of the run atomically: a dict of arrays as .npz, a str as text, else JSON."""
-        path = self.path / name
-        tmp = path.with_name(path.name + ".tmp")
-        if path.suffix == ".npz":
-            with open(tmp, "wb") as f:
-                np.savez(f, **data)
+        """Write a file of the run atomically: a dict of arrays as .npz, bytes as they are, a str as
+        text, else JSON. A write that fails is one line naming the file (BadInput)."""
+        if name.endswith(".npz"):
+            out = io.BytesIO()
+            np.savez(out, **data)
+            data = out.getvalue()
         elif isinstance(data, str):
-            tmp.write_text(data)
-        else:
-            tmp.write_text(json.dumps(data, indent=2) + "\n")
-        os.replace(tmp, path)
+            data = data.encode()
+        elif not isinstance(data, bytes):
+            data = (json.dumps(data, indent=2) + "\n").encode()
+        try:
+            sac.write_atomic(self.path / name, data)
+        except OSError as e:
+            raise BadInput(cannot_write(e)) from None
 
     def done(self) -> dict:
-        """Phases whose outputs are complete; an unreadable phases.json means none is."""
-        try:
-            done = json.loads((self.path / "phases.json").read_text())
-        except (OSError, json.JSONDecodeError):
+        """Phases whose outputs are complete (none before phases.json exists); BadInput if it is
+        damaged, since reading it as empty would silently redo every finished phase."""
+        path = self.path / "phases.json"
+        recover = (f"delete it to redo every phase (the other files stay), or restore it from {path.name}'s "
+                   "backup if you keep one")
+        done = read_json(path, "it records which phases are finished", recover)
+        if done is None:
             return {}
-        return done if isinstance(done, dict) else {}
+        if not isinstance(done, dict) or not all(name in PHASE_NAMES and isinstance(mark, dict)
+                                                 for name, mark in done.items()):
+            raise BadInput(f"{path} is damaged (not a record of finished phases); {recover}")
+        return done
 
-    def mark_done(self, phase: str, wall_s: float) -> None:
+    def mark_done(self, phase: str, wall_s: float, **extra) -> None:
         done = self.done()
         done[phase] = {"wall_s": round(wall_s, 2), "device": self.config["device"],
-                       "finished": datetime.now().isoformat(timespec="seconds")}
+                       "finished": datetime.now().isoformat(timespec="seconds"), **extra}
         self.write("phases.json", done)
 
     def require(self, phase: str) -> None:
@@ -391,11 +503,12 @@ class Run:
         env.close()
         return env.observation_space.shape[0], env.action_space.shape[0], float(env.action_space.high[0])
 
-    def buffers(self) -> list[dict[str, np.ndarray]]:
-        """The run's K batches, checked against the family's env: BadInput if anything is off."""
+    def buffers(self, progress: Progress | None = None) -> list[dict[str, np.ndarray]]:
+        """The run's K batches, checked against the family's env: BadInput if anything is off, and a
+        line of warning on ``progress`` for values out of the env's range."""
         if "collect" not in self.done():
             raise BadInput(f"{self.path} has no complete buffers: run `bmrl collect` first")
-        obs_dim, act_dim, _ = self.spaces()
+        obs_dim, act_dim, max_action = self.spaces()
         batches = []
         for k in range(self.config["mdps"]):
             path = self.path / "buffers" / f"task_{k:02d}.npz"
@@ -406,6 +519,8 @@ class Run:
                 if batch[key].ndim != 2 or batch[key].shape[1] != dim:
                     raise BadInput(f"{path}: {key} has shape {batch[key].shape}, but {self.config['env_id']} "
                                    f"needs {dim} columns")
+            if progress and (found := out_of_range(batch, max_action)):
+                progress.note(f"warning: {path.name} holds {', '.join(found)}; training may diverge")
             batches.append(batch)
         return batches
 
@@ -414,6 +529,7 @@ class Run:
         obs_dim, act_dim, _ = self.spaces()
         agent = checked(load, self.path / file, self.config["device"])
         inner = getattr(agent, "agent", agent)  # tiMe.Teachers wraps its agent
+        refuse_diverged(f"{name} in {file}", inner)
         if (inner.obs_dim, inner.act_dim) != (obs_dim, act_dim) or k not in (None, getattr(inner, "k", None)):
             raise BadInput(f"{self.path}: the {name} weights do not fit this run's {self.config['mdps']} MDPs of "
                            f"{self.config['env_id']}; re-run the phase that wrote {file}")
@@ -436,10 +552,24 @@ def phase(name: str, needs: str | None = None, note: str = "{name}: already done
             if needs:
                 run.require(needs)
             start = time.perf_counter()
-            body(run, progress, **options)
+            try:
+                body(run, progress, **options)
+            except OSError as e:  # what the phase wrote before stays; it is not marked done
+                raise BadInput(f"{name}: {cannot_write(e)}") from None
             run.mark_done(name, time.perf_counter() - start)
         return run_phase
     return wrap
+
+
+def cannot_write(e: OSError) -> str:
+    return (f"cannot write {e.filename or 'a file'}: {e.strerror or e} "
+            "(that file is as it was; finished phases stay done)")
+
+
+def save(name: str, network: torch.nn.Module, save_file, path: Path) -> None:
+    """Save one of the phases' networks, unless it diverged."""
+    refuse_diverged(name, network)
+    save_file(network, path)
 
 
 def sac_online(run: Run, progress: Progress, description: str, tasks: list[float], seed: int,
@@ -482,20 +612,21 @@ def batch_sac(batches, settings: dict, max_action: float, seed: int, device: str
     """Batch SAC (paper section 5.1) with a bar: one agent per given batch, trained with no env at all."""
     bar = progress.bar(description, settings["updates"])
     return sac.train_batch_agents(batches, -max_action, max_action, sac.SACConfig(**settings["sac"]),
-                                  settings["updates"], seed, device, rate(progress, bar), on_chunk, chunks)
+                                  settings["updates"], seed, device, rate(progress, bar, description), on_chunk,
+                                  chunks)
 
 
 def bcq_agents(batches, cfg: bcq.BCQConfig, max_action: float, seed: int, device: str, progress: Progress,
                description: str) -> bcq.BCQ:
     bar = progress.bar(description, cfg.updates)
-    return bcq.train(batches, max_action, cfg, seed, device, rate(progress, bar))
+    return bcq.train(batches, max_action, cfg, seed, device, rate(progress, bar, description))
 
 
 @phase("extract")
 def extract(run: Run, progress: Progress) -> None:
     """Phase 1: a teacher per MDP (BCQ; Batch SAC for the toy) and the Batch SAC baseline."""
     config = run.config
-    batches = run.buffers()
+    batches = run.buffers(progress)
     _, _, max_action = run.spaces()
     settings, device = config["phases"]["extract"], config["device"]
     teachers, baselines = run.folder("teachers"), run.folder("baselines")
@@ -503,11 +634,11 @@ def extract(run: Run, progress: Progress) -> None:
     if teacher["kind"] == "bcq":
         cfg = bcq.BCQConfig(**teacher["bcq"])
         agent = bcq_agents(batches, cfg, max_action, run.seed("teachers"), device, progress, "extract: BCQ teachers")
-        bcq.save_agent(agent, teachers / "teachers.safetensors")
+        save("BCQ teachers", agent, bcq.save_agent, teachers / "teachers.safetensors")
     else:
         agent = batch_sac(batches, teacher, max_action, run.seed("teachers"), device, progress,
                           "extract: Batch SAC teachers")
-        sac.save_agent(agent, teachers / "teachers.safetensors")
+        save("Batch SAC teachers", agent, sac.save_agent, teachers / "teachers.safetensors")
 
     # The baseline that shows MDP mis-identification: Batch SAC on all batches merged, no task
     # information. Every tenth of training, its value estimate at each train task's first state
@@ -526,14 +657,14 @@ def extract(run: Run, progress: Progress) -> None:
 
     baseline = batch_sac([merged], settings["batch_sac"], max_action, run.seed("batch_sac"), device, progress,
                          "extract: Batch SAC (merged)", value_check, chunks=10)
-    sac.save_agent(baseline, baselines / "batch_sac.safetensors")
+    save("Batch SAC baseline", baseline, sac.save_agent, baselines / "batch_sac.safetensors")
     run.folder("curves")
     run.write("curves/batch_sac_value.csv", "\n".join(rows) + "\n")
     if teacher["kind"] == "bcq":
         # The second context-free baseline: one BCQ, with the teachers' settings, on all batches merged.
         merged_bcq = bcq_agents([merged], cfg, max_action, run.seed("bcq_merged"), device, progress,
                                 "extract: BCQ (merged)")
-        bcq.save_agent(merged_bcq, baselines / "bcq_merged.safetensors")
+        save("merged BCQ baseline", merged_bcq, bcq.save_agent, baselines / "bcq_merged.safetensors")
 
 
 @phase("distill", needs="extract")
@@ -541,7 +672,7 @@ def distill(run: Run, progress: Progress) -> None:
     """Phase 2: tiMe distils the teachers into Q_S (G_S, xi_S) with the set encoder f and E, P, on all
     but a held-out share of each MDP's batch. Each loss term's curve goes to curves/distill.csv, and
     what the model kept of its teachers on the held-out share to model/fidelity.json."""
-    batches = run.buffers()
+    batches = run.buffers(progress)
     _, _, max_action = run.spaces()
     teachers = run.weights("teachers", "teachers/teachers.safetensors", tiMe.load_teachers, len(batches))
     cfg = tiMe.TiMeConfig(**run.config["phases"]["distill"])
@@ -551,13 +682,14 @@ def distill(run: Run, progress: Progress) -> None:
     curve: list[dict] = []
 
     def on_progress(update: int, info: dict) -> None:
+        refuse_diverged_losses("distill", update, info)
         curve.append({"update": update, **info})
         progress.update(bar, update, f"{info['ups']:.0f} updates/s, Q_S loss {info['q']:.3g}")
 
     # about 20 points on the curve, at most every 500 updates
     model = tiMe.train(train, teachers, max_action, cfg, seed, run.config["device"], on_progress,
                        progress_every=max(1, min(500, cfg.updates // 20)))
-    tiMe.save_model(model, run.folder("model") / "time.safetensors")
+    save("tiMe model", model, tiMe.save_model, run.folder("model") / "time.safetensors")
     columns = list(curve[0])
     run.folder("curves")
     run.write("curves/distill.csv", ",".join(columns) + "\n" + "".join(
@@ -576,13 +708,22 @@ def oracle(run: Run, progress: Progress) -> None:
     budget of the collect phase. It is the normalized score's reference and never trains tiMe."""
     tasks = run.config["test_tasks"]
     agent, _, curve = sac_online(run, progress, "oracle: SAC on the test tasks", tasks, run.seed("oracle"))
-    sac.save_agent(agent, run.folder("oracle") / "oracle.safetensors")
+    save("oracle", agent, sac.save_agent, run.folder("oracle") / "oracle.safetensors")
     rows = "".join(f"{int(row[0])},{task:.6g},{row[1 + k]:.6g}\n" for k, task in enumerate(tasks) for row in curve)
     run.folder("curves")
     run.write("curves/oracle.csv", "env_steps,task,eval_return\n" + rows)
 
 
 # --------------------------------------------------------------------------- evaluation
+
+
+def checked_episodes(episodes: int | None, config: dict) -> int:
+    """Episodes per task: the preset's unless given, within [1, MAX_EPISODES]."""
+    if episodes is None:
+        return config["phases"]["evaluate"]["episodes"]
+    if not 1 <= episodes <= MAX_EPISODES:
+        raise BadInput(f"--episodes must be in [1, {MAX_EPISODES}], got {episodes}")
+    return episodes
 
 
 def sweep_tasks(config: dict) -> list[float]:
@@ -596,6 +737,8 @@ def evaluation_tasks(config: dict, tasks: list[float] | None = None) -> list[flo
     and without repeats."""
     fam = FAMILIES[config["family"]]
     if tasks:
+        if len(tasks) > MAX_TASKS:
+            raise BadInput(f"at most {MAX_TASKS} tasks per evaluation, got {len(tasks)}")
         outside = [t for t in tasks if not fam.contains(t)]
         if outside:
             raise BadInput(f"task {outside[0]:g} is outside {fam.name}'s interval [{fam.low:g}, {fam.high:g}]")
@@ -675,10 +818,13 @@ def evaluate_tasks(run: Run, progress: Progress, tasks: list[float] | None = Non
     config = run.config
     default_tasks = not tasks
     tasks = evaluation_tasks(config, tasks)
-    episodes = episodes or config["phases"]["evaluate"]["episodes"]
+    episodes = checked_episodes(episodes, config)
     seed = run.seed("evaluate")
     methods, batch_sac_agent = evaluation_methods(run, tasks, seed)
     obs_dim = run.spaces()[0]
+    # the files this merges into, read before anything is rolled out: a damaged one stops it here
+    old = checked(report.load_results, run.path)
+    old_trajectories = checked(report.load_eval_arrays, run.path, "trajectories") if obs_dim == 2 else {}
     bar = progress.bar("evaluate", len(methods))
     records, trajectories = [], {}
     for method, (policy, method_tasks) in methods.items():
@@ -703,12 +849,10 @@ def evaluate_tasks(run: Run, progress: Progress, tasks: list[float] | None = Non
                 trajectories[f"{method}/{task:.6g}"] = result["trajectories"][i]
         progress.advance(bar)
     run.folder("eval")
-    old = checked(report.load_results, run.path)
     fresh = {(r["method"], round(r["task"], 9)) for r in records}
     merged = [r for r in old if (r["method"], round(r["task"], 9)) not in fresh] + records
     run.write("eval/results.json", sorted(merged, key=lambda r: (r["method"], r["task"])))
     if trajectories:
-        old_trajectories = checked(report.load_eval_arrays, run.path, "trajectories")
         run.write("eval/trajectories.npz", {**old_trajectories, **trajectories})
     log = methods["tiMe"][0]
     if default_tasks and log.embeddings:
@@ -774,13 +918,14 @@ def diagnosis(run: Run, model: tiMe.TiMe, teachers: tiMe.Teachers, batches: list
 @phase("diagnose", needs="distill")
 def diagnose(run: Run, progress: Progress, episodes: int | None = None) -> None:
     """Writes ``diagnosis`` to eval/diagnosis.json."""
-    batches = run.buffers()
+    batches = run.buffers(progress)
     model = run.weights("model", "model/time.safetensors", tiMe.load_model)
     teachers = run.weights("teachers", "teachers/teachers.safetensors", tiMe.load_teachers, run.config["mdps"])
     train, _ = tiMe.split_holdout(batches, model.config.holdout_fraction, run.seed("distill"))
-    result = diagnosis(run, model, teachers, train, progress, episodes or run.config["phases"]["evaluate"]["episodes"])
+    result = diagnosis(run, model, teachers, train, progress, checked_episodes(episodes, run.config))
     run.folder("eval")
     run.write("eval/diagnosis.json", result)
 
 
 PHASES = (collect, extract, distill, oracle, evaluate, diagnose)
+PHASE_NAMES = tuple(p.__name__ for p in PHASES)

@@ -26,9 +26,11 @@ Env ids of a module that registers them on import work as ``"module:namespace/Id
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import math
 import os
+import tempfile
 import time
 import zipfile
 from collections.abc import Callable
@@ -40,7 +42,8 @@ import numpy as np
 import torch
 import torch.nn as nn
 from safetensors import safe_open
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file
+from safetensors.torch import save as safetensors_bytes
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 BUFFER_KEYS = ("obs", "actions", "rewards", "next_obs", "terminations", "truncations")
@@ -289,22 +292,54 @@ class ReplayBuffer:
         return out
 
 
-def save_batch(path: str | Path, batch: dict[str, np.ndarray]) -> None:
-    """Write one MDP's batch as .npz, atomically (temp file, then ``os.replace``)."""
+def write_atomic(path: str | Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` so that a reader sees the old file or the new one, never a part: a
+    temp file of a fresh name in the same folder (created exclusively, so no existing file or link
+    there is ever followed), then ``os.replace``. If the write fails (disk full, read-only), the
+    temp file is removed and the OSError names ``path``."""
     path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        np.savez(f, **{key: batch[key] for key in BUFFER_KEYS})
-    os.replace(tmp, path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException as e:
+        Path(tmp).unlink(missing_ok=True)
+        if isinstance(e, OSError):
+            raise OSError(e.errno, e.strerror, str(path)) from None
+        raise
+
+
+def batch_bytes(batch: dict[str, np.ndarray]) -> bytes:
+    """One MDP's batch as the bytes of an .npz file."""
+    out = io.BytesIO()
+    np.savez(out, **{key: batch[key] for key in BUFFER_KEYS})
+    return out.getvalue()
+
+
+def save_batch(path: str | Path, batch: dict[str, np.ndarray]) -> None:
+    """Write one MDP's batch as .npz, atomically."""
+    write_atomic(path, batch_bytes(batch))
 
 
 def load_batch(path: str | Path) -> dict[str, np.ndarray]:
-    """Read one MDP's batch; refuses pickled objects, missing keys, ragged or non-finite data."""
+    """Read one MDP's batch; refuses pickled objects, missing keys, ragged or non-finite data, and
+    arrays whose header claims more data than the file holds (before any of it is allocated)."""
     try:
-        with np.load(path, allow_pickle=False) as data:
-            missing = [key for key in BUFFER_KEYS if key not in data]
+        with zipfile.ZipFile(path) as archive:
+            missing = [key for key in BUFFER_KEYS if f"{key}.npy" not in archive.namelist()]
             if missing:
                 raise ValueError(f"missing arrays {missing}")
+            for key in BUFFER_KEYS:
+                info = archive.getinfo(f"{key}.npy")
+                with archive.open(info) as member:
+                    version = np.lib.format.read_magic(member)
+                    read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                                   else np.lib.format.read_array_header_2_0)
+                    shape, _, dtype = read_header(member)
+                    if math.prod(shape) * dtype.itemsize != info.file_size - member.tell():
+                        raise ValueError(f"{key} claims shape {shape} of {dtype}, which is not what the file holds")
+        with np.load(path, allow_pickle=False) as data:
             batch = {key: np.asarray(data[key], dtype=np.float32) for key in BUFFER_KEYS}
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
         raise ValueError(f"{path}: not a readable batch ({e})") from None
@@ -406,9 +441,11 @@ def train_batch(agent: SAC, buffer: ReplayBuffer, updates: int, progress: Progre
     """Batch SAC: ``updates`` gradient steps of every agent on its fixed buffer, no env at all."""
     start = time.perf_counter()
     for update in range(1, updates + 1):
-        agent.update(buffer.sample(agent.config.batch_size))
+        losses = agent.update(buffer.sample(agent.config.batch_size))
         if progress and (update % progress_every == 0 or update == updates):
-            progress(update, {"ups": update / (time.perf_counter() - start)})
+            # the only host sync, once every `progress_every` updates
+            progress(update, {"ups": update / (time.perf_counter() - start),
+                              **{key: value.cpu().numpy() for key, value in losses.items()}})
     return agent
 
 
@@ -440,9 +477,17 @@ def save_agent(agent: SAC, path: str | Path, metadata: dict | None = None) -> No
     info = {"k": agent.k, "obs_dim": agent.obs_dim, "act_dim": agent.act_dim,
             "config": asdict(agent.config), **(metadata or {})}
     tensors = {name: t.detach().cpu().contiguous() for name, t in agent.state_dict().items()}
-    tmp = path.with_name(path.name + ".tmp")
-    save_file(tensors, str(tmp), metadata={"sac": json.dumps(info)})
-    os.replace(tmp, path)
+    write_atomic(path, safetensors_bytes(tensors, metadata={"sac": json.dumps(info)}))
+
+
+def refuse_other_shapes(build: Callable[[], nn.Module], held: dict[str, tuple[int, ...]]) -> None:
+    """Build the networks that a weights file's metadata describes on torch's meta device, which
+    allocates nothing, and refuse the file unless they are exactly the tensors it holds: metadata
+    that asks for huge layers is refused before anything of that size exists."""
+    with torch.device("meta"):
+        wanted = {name: tuple(t.shape) for name, t in build().state_dict().items()}
+    if wanted != held:
+        raise ValueError("its metadata describes other networks than the tensors it holds")
 
 
 def load_agent(path: str | Path, device: str = "cpu") -> SAC:
@@ -450,8 +495,11 @@ def load_agent(path: str | Path, device: str = "cpu") -> SAC:
     try:
         with safe_open(str(path), framework="pt") as f:
             info = json.loads(f.metadata()["sac"])
-        tensors = load_file(str(path))
+            held = {name: tuple(f.get_slice(name).get_shape()) for name in f.keys()}
         config = SACConfig(**info["config"])
+        bound = np.ones(held["actor.action_scale"], dtype=np.float32)  # the bounds' shape; the tensors hold them
+        refuse_other_shapes(lambda: SAC(info["k"], info["obs_dim"], info["act_dim"], -bound, bound, config), held)
+        tensors = load_file(str(path))
         scale, bias = tensors["actor.action_scale"], tensors["actor.action_bias"]
         agent = SAC(info["k"], info["obs_dim"], info["act_dim"], bias - scale, bias + scale, config)
         agent.load_state_dict(tensors)
@@ -501,10 +549,10 @@ def main(argv: list[str] | None = None) -> None:
                                             report)
         for k in range(agent.k):
             save_batch(out / f"task_{k:02d}.npz", buffer.to_numpy(k))
-        tmp = out / "curve.csv.tmp"
-        np.savetxt(tmp, curve, delimiter=",", comments="",
+        text = io.StringIO()
+        np.savetxt(text, curve, delimiter=",", comments="",
                    header="env_steps," + ",".join(f"task_{k:02d}" for k in range(agent.k)))
-        os.replace(tmp, out / "curve.csv")
+        write_atomic(out / "curve.csv", text.getvalue().encode())
     save_agent(agent, out / "sac.safetensors")
     print(f"wrote {out}")
 

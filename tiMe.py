@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields, replace
@@ -42,7 +41,8 @@ import numpy as np
 import torch
 import torch.nn as nn
 from safetensors import safe_open
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file
+from safetensors.torch import save as safetensors_bytes
 
 import bcq
 import sac
@@ -710,22 +710,22 @@ def save_model(model: TiMe, path: str | Path, metadata: dict | None = None) -> N
             "bcq_heads": model.bcq_heads, "latent_dim": model.latent_dim, "config": asdict(model.config),
             **(metadata or {})}
     tensors = {name: t.detach().cpu().contiguous() for name, t in model.state_dict().items()}
-    tmp = path.with_name(path.name + ".tmp")
-    save_file(tensors, str(tmp), metadata={"time": json.dumps(info)})
-    os.replace(tmp, path)
+    sac.write_atomic(path, safetensors_bytes(tensors, metadata={"time": json.dumps(info)}))
 
 
 def load_model(path: str | Path, device: str = "cpu") -> TiMe:
     """Rebuild a model saved by ``save_model``; a damaged file raises ValueError."""
+    renamed = lambda name: "predictor." + name[6:] if name.startswith("model.") else name  # noqa: E731
     try:
         with safe_open(str(path), framework="pt") as f:
             info = json.loads(f.metadata()["time"])
-        model = TiMe(info["obs_dim"], info["act_dim"], info["max_action"], TiMeConfig(**info["config"]),
-                     info["bcq_heads"], info["latent_dim"])
-        # files from before P was named `predictor` call it `model`
-        tensors = {("predictor." + name[6:] if name.startswith("model.") else name): t
-                   for name, t in load_file(str(path)).items()}
-        model.load_state_dict(tensors)
+            # files from before P was named `predictor` call it `model`
+            held = {renamed(name): tuple(f.get_slice(name).get_shape()) for name in f.keys()}
+        build = lambda: TiMe(info["obs_dim"], info["act_dim"], info["max_action"],  # noqa: E731
+                             TiMeConfig(**info["config"]), info["bcq_heads"], info["latent_dim"])
+        sac.refuse_other_shapes(build, held)
+        model = build()
+        model.load_state_dict({renamed(name): t for name, t in load_file(str(path)).items()})
     except Exception as e:  # safetensors, json and torch each raise their own kinds
         raise ValueError(f"{path}: not a readable tiMe weights file ({e})") from e
     return model.to(device).eval()

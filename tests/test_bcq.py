@@ -97,7 +97,7 @@ def test_bcq_runs_copied_alone(tmp_path):
 def test_the_parts_bcq_copies_from_sac_are_still_the_same_source():
     """bcq.py and sac.py each run alone, so each holds its own copy of these; they must not drift apart."""
     same = lambda name: inspect.getsource(getattr(sac, name)) == inspect.getsource(getattr(bcq, name))  # noqa: E731
-    for name in ("_doc", "VectorizedLinear", "vectorized_mlp", "load_batch"):
+    for name in ("_doc", "VectorizedLinear", "vectorized_mlp", "load_batch", "write_atomic", "refuse_other_shapes"):
         assert same(name), name
     assert inspect.getsource(sac.SAC.autocast) == inspect.getsource(bcq.BCQ.autocast)
     assert sac.BUFFER_KEYS == bcq.BUFFER_KEYS and sac.PRECISIONS == bcq.PRECISIONS

@@ -60,7 +60,7 @@ def test_collect_halfcheetah_smoke(tmp_path):
 
 def test_bad_input_is_one_line_and_exit_2(tmp_path, point_run):
     assert_bad_input(invoke("collect", "walker"), "unknown family")
-    assert_bad_input(invoke("collect", "point", "--mdps", "0"), "--mdps must be at least 1")
+    assert_bad_input(invoke("collect", "point", "--mdps", "0"), "--mdps must be in [1, 1024]")
     assert_bad_input(invoke("collect", "point", "--preset", "huge"), "unknown preset")
     assert_bad_input(invoke("collect", "point", "--seed", "-1"), "--seed must be in")
     assert_bad_input(invoke("collect", "point", "--precision", "fp16"), "unknown precision")
@@ -82,7 +82,7 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, point_run):
 
 
 def test_imports_run_one_way():
-    """cli -> pipeline -> tiMe -> bcq, sac; cli -> report; pipeline may read results through report."""
+    """cli -> data -> pipeline -> tiMe -> bcq, sac; cli -> report; pipeline may read results through report."""
     project = {path.stem for path in ROOT.glob("*.py")}
 
     def imported(path):
@@ -94,7 +94,8 @@ def test_imports_run_one_way():
         return names & project
 
     allowed = {"envs": set(), "sac": set(), "bcq": set(), "report": set(), "tiMe": {"bcq", "sac"},
-               "pipeline": {"bcq", "envs", "report", "sac", "tiMe"}, "cli": {"pipeline", "report"}}
+               "pipeline": {"bcq", "envs", "report", "sac", "tiMe"}, "data": {"envs", "pipeline", "sac"},
+               "cli": {"data", "pipeline", "report"}}
     assert set(allowed) == project
     for name, may in allowed.items():
         assert imported(ROOT / f"{name}.py") <= may, name

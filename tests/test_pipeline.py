@@ -224,4 +224,4 @@ def test_diagnose_swaps_tiMe_s_parts_for_the_teachers(halfcheetah_smoke, tmp_pat
     shutil.copytree(out, fresh)
     (fresh / "phases.json").write_text(json.dumps({"collect": {"wall_s": 1}, "extract": {"wall_s": 1}}))
     assert_bad_input(invoke("diagnose", fresh), "run `bmrl distill")
-    assert_bad_input(invoke("diagnose", out, "--episodes", "0"), "at least 1")
+    assert_bad_input(invoke("diagnose", out, "--episodes", "0"), "--episodes must be in [1, 1000]")

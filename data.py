@@ -1,0 +1,376 @@
+"""Existing data in and out of bmrl: ``bmrl import`` makes a run folder from batches that bmrl did not
+collect (Minari datasets, or bmrl's own buffer files), ``bmrl export --minari`` writes a run's batches
+as Minari datasets.
+
+How transitions line up, both ways. Transition t of an episode is (observations[t], actions[t],
+rewards[t], observations[t + 1], terminations[t], truncations[t]): Minari keeps one observation more
+than actions per episode, so ``next_obs = observations[1:]``. An episode ends at the step whose
+termination (a true end: the critics do not bootstrap past it) or truncation (a cut: time limit, or
+the end of the data) is set, and nowhere else.
+
+An import is the collect phase done another way: the run's config records where the data came from
+(``imported``: each source's path, format and the sha256 of every file read) and the imported task
+values become the run's train tasks; ``phases.json`` marks collect done, so extract, distill and
+evaluate go on as after a collect. Every source is read and checked before anything is written.
+
+Minari is an optional extra (``pip install -e ".[minari]"``), imported only where it is needed.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+import time
+import warnings
+from dataclasses import dataclass
+from datetime import datetime
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+import envs
+import pipeline
+import sac
+
+BadInput = pipeline.BadInput
+TASKS_FILE = "tasks.json"  # names the family, the task keyword and each buffer file's task value
+
+
+def minari_module():
+    """Minari, or one line that says how to install it."""
+    try:
+        import minari
+    except ImportError:
+        raise BadInput('Minari datasets need the optional extra: pip install -e ".[minari]"') from None
+    return minari
+
+
+def sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+@functools.cache
+def family_spaces(family: str) -> tuple[gym.spaces.Space, gym.spaces.Space]:
+    """The observation and action spaces of a family's env, which imported data must have."""
+    env = gym.make(envs.FAMILIES[family].env_id)
+    env.close()
+    return env.observation_space, env.action_space
+
+
+@dataclass
+class Mdp:
+    """One MDP's data as read from a source: its family, task value and batch (``sac.BUFFER_KEYS``)."""
+
+    name: str  # where it came from, for messages and the buffer's .json
+    family: str
+    task: float
+    batch: dict[str, np.ndarray]
+
+
+# --------------------------------------------------------------------------- bmrl's own buffer files
+
+
+def read_buffer_folder(folder: Path) -> tuple[list[Mdp], dict]:
+    """A folder of ``task_XX.npz`` files (a run's ``buffers/``, or a user's own in that format) with a
+    tasks.json: ``{"family": "point", "parameter": "goal_angle", "files": {"task_00.npz": 0.0, ...}}``.
+    The MDPs come in the order tasks.json lists them."""
+    try:
+        spec = json.loads((folder / TASKS_FILE).read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise BadInput(f"{folder / TASKS_FILE}: not readable JSON ({e})") from None
+    if not isinstance(spec, dict) or not {"family", "parameter", "files"} <= set(spec) \
+            or not isinstance(spec["files"], dict) or not spec["files"]:
+        raise BadInput(f'{folder / TASKS_FILE} must hold {{"family": ..., "parameter": ..., '
+                       '"files": {"task_00.npz": task value, ...}}')
+    family = spec["family"]
+    if family not in envs.FAMILIES:
+        raise BadInput(f"{folder / TASKS_FILE}: unknown family {family!r}; choose one of {', '.join(envs.FAMILIES)}")
+    if spec["parameter"] != envs.FAMILIES[family].parameter:
+        raise BadInput(f"{folder / TASKS_FILE}: {family}'s task keyword is {envs.FAMILIES[family].parameter!r}, "
+                       f"not {spec['parameter']!r}")
+    mdps, checksums = [], {TASKS_FILE: sha256(folder / TASKS_FILE)}
+    for file, task in spec["files"].items():
+        path = folder / file
+        if Path(file).name != file or not path.is_file():  # only files of this very folder
+            raise BadInput(f"{folder / TASKS_FILE} names {file!r}, which is not a file in {folder}")
+        if not isinstance(task, (int, float)) or isinstance(task, bool):
+            raise BadInput(f"{folder / TASKS_FILE}: the task value of {file} must be a number, got {task!r}")
+        mdps.append(Mdp(str(path), family, float(task), pipeline.checked(sac.load_batch, path)))
+        checksums[file] = sha256(path)
+    return mdps, {"path": str(folder.resolve()), "format": "bmrl buffer files", "sha256": checksums}
+
+
+# --------------------------------------------------------------------------- Minari datasets
+
+
+def minari_folder(source: str, root: Path | None) -> Path:
+    """The ``data`` folder of a Minari dataset given by folder, or by id under the Minari root
+    (``--root``, else ``MINARI_DATASETS_PATH``, else Minari's default ~/.minari/datasets)."""
+    path = Path(source)
+    if path.is_dir():
+        folder = path / "data" if (path / "data").is_dir() else path
+        if not (folder / "metadata.json").is_file():
+            raise BadInput(f"{source}: a folder with neither {TASKS_FILE} (bmrl buffer files) nor a Minari "
+                           "dataset's metadata.json")
+        return folder
+    if root is None:
+        minari_module()
+        from minari.storage import get_dataset_path
+        root = get_dataset_path()
+    if not (root / source / "data").is_dir():
+        raise BadInput(f"{source}: no such folder, nor a Minari dataset id under {root} "
+                       "(give the dataset's folder, or its root with --root or MINARI_DATASETS_PATH)")
+    return root / source / "data"
+
+
+def same_box(space: gym.spaces.Space, reference: gym.spaces.Box) -> bool:
+    """A Box of the reference's shape and bounds, whatever its dtype (bmrl keeps float32)."""
+    return (isinstance(space, gym.spaces.Box) and space.shape == reference.shape
+            and np.array_equal(space.low, reference.low) and np.array_equal(space.high, reference.high))
+
+
+def transitions(dataset, source: str, spaces: tuple[gym.spaces.Box, gym.spaces.Box]) -> dict[str, np.ndarray]:
+    """A Minari dataset's episodes as one batch of transitions (``sac.BUFFER_KEYS``, float32)."""
+    # bmrl's export cut the buffer's last episode short and marked it truncated, as Minari needs
+    # every episode to end; the buffer itself had no flag there, and gets none back.
+    mark = dataset.storage.metadata.get("bmrl")
+    bmrl_cut = isinstance(mark, dict) and mark.get("unfinished_last_episode") is True
+    parts = {key: [] for key in sac.BUFFER_KEYS}
+    for i, episode in enumerate(dataset.iterate_episodes()):
+        observations, actions = (np.asarray(x, dtype=np.float32) for x in (episode.observations, episode.actions))
+        steps = len(actions)
+        if len(observations) != steps + 1:
+            raise BadInput(f"{source}: episode {episode.id} has {len(observations)} observations for "
+                           f"{steps} actions; Minari episodes hold one observation more than actions")
+        if observations.shape[1:] != spaces[0].shape or actions.shape[1:] != spaces[1].shape:
+            raise BadInput(f"{source}: episode {episode.id} holds observations {observations.shape} and actions "
+                           f"{actions.shape}, not of its spaces' shapes")
+        if any(len(getattr(episode, key)) != steps for key in ("rewards", "terminations", "truncations")):
+            raise BadInput(f"{source}: episode {episode.id} has not one reward, termination and truncation per action")
+        if steps == 0:
+            continue
+        truncations = np.asarray(episode.truncations, dtype=np.float32)
+        if not (episode.terminations[-1] or episode.truncations[-1]):
+            truncations[-1] = 1.0  # the episode stops here without a flag: a cut, as Minari's collector marks it
+        if bmrl_cut and i == dataset.total_episodes - 1:
+            truncations[-1] = 0.0
+        for key, value in (("obs", observations[:-1]), ("next_obs", observations[1:]), ("actions", actions),
+                           ("rewards", episode.rewards), ("terminations", episode.terminations),
+                           ("truncations", truncations)):
+            parts[key].append(np.asarray(value, dtype=np.float32))
+    if not parts["rewards"]:
+        raise BadInput(f"{source}: the dataset holds no transitions")
+    return {key: np.concatenate(value) for key, value in parts.items()}
+
+
+def read_minari(source: str, root: Path | None, first) -> tuple[Mdp, dict, tuple]:
+    """One Minari dataset as one MDP: the family is the bmrl family whose env id the dataset's env spec
+    names, the task value that spec's keyword. ``first`` is the first dataset's family and (observation,
+    action) spaces, which every other of that family must equal; it returns this one's."""
+    folder = minari_folder(source, root)
+    minari = minari_module()
+    try:
+        dataset = minari.MinariDataset(folder)
+    except (OSError, ValueError, KeyError, AssertionError, json.JSONDecodeError) as e:
+        reason = str(e).splitlines()[0] if str(e) else type(e).__name__  # Minari checks some things by assert
+        raise BadInput(f"{source}: not a readable Minari dataset ({reason})") from None
+    spec = dataset.env_spec
+    if spec is None:
+        raise BadInput(f"{source}: the dataset has no env spec, so neither its family nor its task value is known")
+    family = next((f.name for f in envs.FAMILIES.values() if f.env_id == spec.id), None)
+    if family is None:
+        raise BadInput(f"{source}: its env {spec.id} is not a bmrl family's "
+                       f"({', '.join(f.env_id for f in envs.FAMILIES.values())})")
+    parameter = envs.FAMILIES[family].parameter
+    try:
+        task = float(spec.kwargs[parameter])
+    except (KeyError, TypeError, ValueError):
+        raise BadInput(f"{source}: its env spec's kwargs hold no number {parameter!r} (the task value)") from None
+    spaces = (dataset.observation_space, dataset.action_space)
+    if first is not None and first[0] == family and spaces != first[1]:  # another family: check() says so
+        raise BadInput(f"{source}: its spaces {spaces[0]}, {spaces[1]} differ from the first dataset's "
+                       f"{first[1][0]}, {first[1][1]}")
+    wanted = family_spaces(family)
+    if not all(same_box(space, want) for space, want in zip(spaces, wanted)):
+        raise BadInput(f"{source}: its spaces {spaces[0]}, {spaces[1]} are not {spec.id}'s {wanted[0]}, {wanted[1]}")
+    try:
+        batch = transitions(dataset, source, wanted)
+    except (OSError, KeyError) as e:  # a damaged data file
+        raise BadInput(f"{source}: not a readable Minari dataset ({e})") from None
+    checksums = {str(p.relative_to(folder)): sha256(p) for p in sorted(folder.rglob("*")) if p.is_file()}
+    return (Mdp(source, family, task, batch),
+            {"path": str(folder.resolve()), "format": "minari", "id": dataset.id, "sha256": checksums}, spaces)
+
+
+# --------------------------------------------------------------------------- import
+
+
+def check(mdps: list[Mdp]) -> str:
+    """What every run needs of its MDPs, whatever the source: one family, distinct task values inside
+    its interval, batches of at least 2 finite transitions with the env's dimensions. Returns the family."""
+    families = sorted({m.family for m in mdps})
+    if len(families) > 1:
+        raise BadInput(f"the sources mix families ({', '.join(families)}); a run holds one")
+    fam = envs.FAMILIES[families[0]]
+    obs_space, act_space = family_spaces(fam.name)
+    for k, m in enumerate(mdps):
+        if not fam.contains(m.task):
+            raise BadInput(f"{m.name}: task {m.task:g} is outside {fam.name}'s interval [{fam.low:g}, {fam.high:g}]")
+        twin = next((o for o in mdps[:k] if np.isclose(o.task, m.task)), None)
+        if twin is not None:
+            raise BadInput(f"{m.name} and {twin.name} hold the same task {m.task:g}; each MDP needs its own")
+        n = len(m.batch["rewards"])
+        if n < 2:
+            raise BadInput(f"{m.name}: {n} transitions; a batch needs at least 2 (one to learn from, one as context)")
+        for key, dim in (("obs", obs_space.shape[0]), ("next_obs", obs_space.shape[0]),
+                         ("actions", act_space.shape[0])):
+            if m.batch[key].shape != (n, dim):
+                raise BadInput(f"{m.name}: {key} has shape {m.batch[key].shape}, but {fam.env_id} needs ({n}, {dim})")
+        bad = [key for key, value in m.batch.items() if not np.isfinite(value).all()]
+        if bad:
+            raise BadInput(f"{m.name}: NaN or inf in {', '.join(bad)}")
+    return fam.name
+
+
+def import_run(sources: list[str], out: Path, preset: str, seed: int, device: str, precision: str,
+               root: Path | None, progress: pipeline.Progress) -> pipeline.Run:
+    """A new run folder at ``out`` whose collect phase is the imported data: each source is a folder with
+    a tasks.json (bmrl buffer files, any number of MDPs) or a Minari dataset (one MDP)."""
+    start = time.perf_counter()
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise BadInput(f"--out {out} already holds files; import into a new folder")
+    mdps, provenance, first = [], [], None
+    for source in sources:
+        if (Path(source) / TASKS_FILE).is_file():
+            read, origin = read_buffer_folder(Path(source))
+            mdps += read
+        else:
+            mdp, origin, spaces = read_minari(source, root, first)
+            mdps.append(mdp)
+            first = first or (mdp.family, spaces)
+        provenance.append(origin)
+    family = check(mdps)
+    # Nothing is written before here: a refused import leaves --out as it was.
+    run = pipeline.Run.prepare(family, len(mdps), preset, seed, device, out, precision,
+                               train_tasks=[m.task for m in mdps], extra={"imported": {
+                                   "sources": provenance, "time": datetime.now().isoformat(timespec="seconds")}})
+    bar = progress.bar("import: buffers", len(mdps))
+    for k, m in enumerate(mdps):
+        sac.save_batch(run.folder("buffers") / f"task_{k:02d}.npz", m.batch)
+        run.write(f"buffers/task_{k:02d}.json", {
+            "env_id": run.config["env_id"], "parameter": run.config["parameter"], "task": m.task,
+            "steps": len(m.batch["rewards"]), "seed": seed, "source": f"imported from {m.name}"})
+        progress.update(bar, k + 1)
+    run.mark_done("collect", time.perf_counter() - start, imported=True)
+    return run
+
+
+# --------------------------------------------------------------------------- export
+
+
+def episodes(batch: dict[str, np.ndarray], name: str) -> tuple[list[dict], bool]:
+    """A batch split into its episodes, each as Minari's arrays (observations one longer than actions),
+    and whether the last one was unfinished (then it is marked truncated). Inside an episode every
+    next_obs must be the next step's obs, else the batch is no sequence of episodes."""
+    ends = (batch["terminations"] > 0) | (batch["truncations"] > 0)
+    n = len(ends)
+    unfinished = not ends[-1]
+    stops = list(np.flatnonzero(ends) + 1) + ([n] if unfinished else [])
+    out, start = [], 0
+    for stop in stops:
+        obs, next_obs = batch["obs"][start:stop], batch["next_obs"][start:stop]
+        broken = np.flatnonzero((next_obs[:-1] != obs[1:]).any(axis=1))
+        if len(broken):
+            t = start + int(broken[0])
+            raise BadInput(f"{name}: next_obs[{t}] is not obs[{t + 1}], yet neither termination nor truncation "
+                           "ends an episode there: the batch is no sequence of episodes, as Minari stores them")
+        truncations = batch["truncations"][start:stop] > 0
+        if stop == n and unfinished:
+            truncations[-1] = True
+        out.append({"observations": np.concatenate([obs, next_obs[-1:]]), "actions": batch["actions"][start:stop],
+                    "rewards": batch["rewards"][start:stop], "terminations": batch["terminations"][start:stop] > 0,
+                    "truncations": truncations})
+        start = stop
+    return out, unfinished
+
+
+@contextlib.contextmanager
+def minari_root(root: Path):
+    """Minari finds its root in MINARI_DATASETS_PATH at every call: point it at ``root`` for a while."""
+    before = os.environ.get("MINARI_DATASETS_PATH")
+    os.environ["MINARI_DATASETS_PATH"] = str(root)
+    try:
+        yield
+    finally:
+        if before is None:
+            del os.environ["MINARI_DATASETS_PATH"]
+        else:
+            os.environ["MINARI_DATASETS_PATH"] = before
+
+
+def export_minari(run_path: Path, root: Path | None, progress: pipeline.Progress) -> list[str]:
+    """Each MDP's batch of a run as the Minari dataset ``bmrl/<family>/task_XX-v0`` under ``root``, its
+    task value in the env spec's kwargs (ids allow no dots); the family's interval and test tasks go
+    into the namespace ``bmrl/<family>``'s metadata. Returns the ids."""
+    minari = minari_module()
+    from minari.data_collector import EpisodeBuffer
+    from minari.namespace import create_namespace, list_local_namespaces, update_namespace_metadata
+    from minari.storage import get_dataset_path
+
+    run = pipeline.Run.open(run_path, "cpu")
+    config, batches = run.config, run.buffers()
+    fam = envs.FAMILIES[config["family"]]
+    namespace = f"bmrl/{fam.name}"
+    ids = [f"{namespace}/task_{k:02d}-v0" for k in range(len(batches))]
+    # absolute: Minari builds some of its paths twice over from a relative root
+    root = (Path(root) if root is not None else get_dataset_path()).resolve()
+    taken = [i for i in ids if (root / i).exists()]
+    if taken:
+        raise BadInput(f"{root / taken[0]} already exists; delete it or export under another --root")
+    split = [episodes(batch, f"{run.path}/buffers/task_{k:02d}.npz") for k, batch in enumerate(batches)]
+    source = "imported: " + ", ".join(s["path"] for s in config["imported"]["sources"]) \
+        if "imported" in config else "online SAC replay buffer (bmrl collect)"
+    bar = progress.bar("export: Minari datasets", len(ids))
+    # Minari writes a dataset file by file; they are made in a hidden folder of the root (Minari
+    # lists no hidden folder) and moved into place whole, so a failed export leaves no half dataset.
+    root.mkdir(parents=True, exist_ok=True)
+    stage = Path(tempfile.mkdtemp(prefix=".bmrl-export-", dir=root))
+    try:
+        with minari_root(stage), warnings.catch_warnings():
+            # a local export has no author or code permalink to give; the eval env is the data's own env
+            warnings.filterwarnings("ignore", r"`(author|author_email|code_permalink|eval_env)` is set to None")
+            for k, (dataset_id, task, (parts, unfinished)) in enumerate(zip(ids, config["train_tasks"], split)):
+                env = fam.make(task)
+                dataset = minari.create_dataset_from_buffers(
+                    dataset_id, [EpisodeBuffer(**episode) for episode in parts], env=env, algorithm_name=source,
+                    description=f"{fam.env_id} with {fam.parameter}={task!r}: MDP {k} of the bmrl run "
+                                f"{run.path.resolve()}", data_format="hdf5")
+                env.close()
+                dataset.storage.update_metadata({"bmrl": {
+                    "family": fam.name, "parameter": fam.parameter, "task": task, "run": str(run.path.resolve()),
+                    "unfinished_last_episode": bool(unfinished)}})
+                progress.update(bar, k + 1, dataset_id)
+        with minari_root(root):
+            metadata = dict(family=fam.name, env_id=fam.env_id, parameter=fam.parameter, interval=[fam.low, fam.high],
+                            test_tasks=list(fam.test_tasks), train_tasks=config["train_tasks"])
+            description = (f"bmrl's {fam.name} family ({fam.env_id}): one dataset per MDP, its task value in the "
+                           f"env spec's kwargs[{fam.parameter!r}]")
+            if namespace in list_local_namespaces():
+                update_namespace_metadata(namespace, description, **metadata)
+            else:
+                create_namespace(namespace, description, **metadata)
+        for dataset_id in ids:
+            os.replace(stage / dataset_id, root / dataset_id)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+    return ids

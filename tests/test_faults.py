@@ -1,0 +1,186 @@
+"""Faults a run folder must survive: a second writer, a write that fails, damaged bookkeeping, a
+network that diverges, sizes no one means. Each ends in one line and exit status 2 with nothing
+already written changed, or recovers."""
+
+import errno
+import json
+import os
+import shutil
+import subprocess
+import sys
+import zipfile
+
+import pytest
+from helpers import ROOT, assert_bad_input, invoke
+from safetensors import safe_open
+from safetensors.torch import load_file, save_file
+
+import sac
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("faults") / "point"
+    result = invoke("run", "point", "--preset", "smoke", "--no-oracle", "--out", out)
+    assert result.exit_code == 0, result.output
+    return out
+
+
+def snapshot(folder):
+    """Every file of a run folder and its bytes (the lock file aside, which only holds a PID)."""
+    return {p.relative_to(folder): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()
+            and p.name != ".lock"}
+
+
+def copy_of(smoke_run, tmp_path, name="copy"):
+    run = tmp_path / name
+    shutil.copytree(smoke_run, run)
+    return run
+
+
+def assert_error_line(result, fragment):
+    """Exit 2 and one error line with ``fragment``; progress lines before it are allowed."""
+    assert result.exit_code == 2, result.output
+    assert "Traceback" not in result.output
+    errors = [line for line in result.output.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and fragment in errors[0], result.output
+
+
+def test_a_second_writer_is_refused_and_a_killed_writer_s_lock_is_taken_over(smoke_run, tmp_path):
+    run = copy_of(smoke_run, tmp_path)
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time; from pathlib import Path; sys.path.insert(0, sys.argv[1]); "
+         "import pipeline; pipeline.Run.open(Path(sys.argv[2]), 'cpu'); print('locked', flush=True); time.sleep(120)",
+         str(ROOT), str(run)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        before = snapshot(run)
+        assert_bad_input(invoke("evaluate", run), f"in use by another bmrl process (pid {holder.pid})")
+        assert_bad_input(invoke("run", "point", "--preset", "smoke", "--out", run), "in use by another")
+        assert snapshot(run) == before
+    finally:
+        holder.kill()
+        holder.wait()
+    # the kernel dropped the killed holder's lock: the next command just goes on
+    assert invoke("diagnose", run, "--episodes", "1").exit_code == 0
+
+
+def test_a_failed_write_is_one_line_and_leaves_no_temp_file(smoke_run, tmp_path, monkeypatch):
+    run = copy_of(smoke_run, tmp_path)
+    before = snapshot(run)
+    replace, full = os.replace, []
+
+    def disk_full_for(name):
+        def replace_unless_full(src, dst):
+            if name in str(dst):
+                full.append(dst)
+                raise OSError(errno.ENOSPC, "No space left on device")
+            replace(src, dst)
+        monkeypatch.setattr(os, "replace", replace_unless_full)
+
+    disk_full_for("results.json")
+    result = invoke("evaluate", run)
+    assert_error_line(result, "No space left on device")
+    assert f"cannot write {run / 'eval' / 'results.json'}" in result.output
+    assert snapshot(run) == before and not list(run.rglob("*.tmp"))
+    # inside a phase, through an algorithm file's own save: the phase is not marked done
+    disk_full_for("task_01.npz")
+    fresh = tmp_path / "fresh"
+    result = invoke("collect", "point", "--preset", "smoke", "--out", fresh)
+    assert_error_line(result, "collect: cannot write")
+    assert "task_01.npz: No space left on device" in result.output and full
+    assert not list(fresh.rglob("*.tmp")) and not (fresh / "phases.json").exists()
+    assert (fresh / "buffers" / "task_00.npz").exists()  # what was written before the fault stays
+
+
+@pytest.mark.parametrize("damage", ["empty", "truncated", "random bytes", "not a record"])
+def test_damaged_bookkeeping_stops_the_command_and_says_how_to_recover(smoke_run, tmp_path, damage):
+    run = copy_of(smoke_run, tmp_path)
+    phases = run / "phases.json"
+    text = phases.read_bytes()
+    phases.write_bytes({"empty": b"", "truncated": text[:len(text) // 2], "random bytes": bytes(range(256)),
+                        "not a record": b"[1, 2]"}[damage])
+    before = snapshot(run)
+    for args in (("run", "point", "--preset", "smoke", "--out", run), ("evaluate", run), ("report", run)):
+        result = invoke(*args)
+        assert "phases.json is damaged" in result.output and "delete it to redo every phase" in result.output
+        assert result.exit_code == 2 and "Traceback" not in result.output
+    assert snapshot(run) == before
+    # the recovery it names: without phases.json the run starts over, and every phase is redone
+    phases.unlink()
+    assert invoke("run", "point", "--preset", "smoke", "--no-oracle", "--out", run).exit_code == 0
+    assert "evaluate" in json.loads(phases.read_text())
+
+
+def test_a_damaged_config_is_one_line(smoke_run, tmp_path):
+    run = copy_of(smoke_run, tmp_path)
+    (run / "config.json").write_bytes(bytes(range(256)))
+    before = snapshot(run)
+    assert_bad_input(invoke("evaluate", run), "config.json is damaged")
+    assert_bad_input(invoke("run", "point", "--preset", "smoke", "--out", run), "config.json is damaged")
+    assert snapshot(run) == before
+
+
+def test_evaluate_reads_what_it_merges_into_before_it_writes(smoke_run, tmp_path):
+    run = copy_of(smoke_run, tmp_path)
+    (run / "eval" / "trajectories.npz").write_bytes(b"not a zip")
+    before = snapshot(run)
+    assert_bad_input(invoke("evaluate", run, "--episodes", "1"), "trajectories")
+    assert snapshot(run) == before  # results.json did not get this evaluation's records
+
+
+def test_a_network_that_diverges_is_not_saved_or_marked_done(smoke_run, tmp_path):
+    run = copy_of(smoke_run, tmp_path)
+    (run / "phases.json").write_text(json.dumps({"collect": {"wall_s": 1}}))
+    for path in (run / "teachers").iterdir():
+        path.unlink()
+    for path in (run / "buffers").glob("*.npz"):
+        batch = sac.load_batch(path)
+        sac.save_batch(path, {**batch, "obs": batch["obs"] * 1e30, "next_obs": batch["next_obs"] * 1e30})
+    result = invoke("extract", run)
+    assert_error_line(result, "NaN or inf by update")
+    assert "warning: task_00.npz holds obs beyond ±1e+06" in result.output
+    assert list(json.loads((run / "phases.json").read_text())) == ["collect"]
+    assert not list((run / "teachers").iterdir())
+
+
+def test_weights_that_diverged_on_disk_are_refused(smoke_run, tmp_path):
+    run = copy_of(smoke_run, tmp_path)
+    path = run / "model" / "time.safetensors"
+    with safe_open(str(path), framework="pt") as f:
+        metadata = f.metadata()
+    tensors = load_file(str(path))
+    name = next(iter(tensors))
+    tensors[name][...] = float("nan")
+    save_file(tensors, str(path), metadata=metadata)
+    assert_bad_input(invoke("evaluate", run), "the model in model/time.safetensors diverged")
+
+
+def test_sizes_no_one_means_are_refused_before_anything_is_allocated(smoke_run, tmp_path):
+    assert_bad_input(invoke("run", "point", "--mdps", "1000000", "--out", tmp_path / "huge"), "--mdps must be in")
+    assert not (tmp_path / "huge").exists()
+    run = copy_of(smoke_run, tmp_path)
+    assert_bad_input(invoke("evaluate", run, "--episodes", "10000000"), "--episodes must be in")
+
+    # weights whose metadata asks for layers of 10^7 units, with the same tensors
+    teachers = run / "teachers" / "teachers.safetensors"
+    with safe_open(str(teachers), framework="pt") as f:
+        info = json.loads(f.metadata()["sac"])
+    info["config"]["hidden"] = 10**7
+    save_file(load_file(str(teachers)), str(teachers), metadata={"sac": json.dumps(info)})
+    (run / "phases.json").write_text(json.dumps({"collect": {"wall_s": 1}, "extract": {"wall_s": 1}}))
+    assert_bad_input(invoke("distill", run), "metadata describes other networks")
+
+    # an array header that claims 10^12 rows, in an otherwise intact file
+    path = run / "buffers" / "task_00.npz"
+    with zipfile.ZipFile(path) as archive:
+        members = {name: archive.read(name) for name in archive.namelist()}
+    obs = members["obs.npy"]
+    header_end = obs.index(b"\n") + 1
+    claimed = obs[:header_end].replace(b"(600, 2)", b"(1000000000000, 2)")
+    members["obs.npy"] = claimed[:header_end - 1].ljust(header_end - 1) + b"\n" + obs[header_end:]
+    with zipfile.ZipFile(path, "w") as archive:
+        for name, data in members.items():
+            archive.writestr(name, data)
+    (run / "phases.json").write_text(json.dumps({"collect": {"wall_s": 1}}))
+    assert_bad_input(invoke("extract", run), "obs claims shape (1000000000000, 2)")
