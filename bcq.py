@@ -326,22 +326,75 @@ def load_batch(path: str | Path) -> dict[str, np.ndarray]:
 
 
 ProgressFn = Callable[[int, dict], None]
+# ``checkpoint(update, state)`` is offered the training's state at every progress report and at the
+# end; it calls ``state()`` (tensors, info) only when it keeps one. ``resume`` hands such a state back.
+TrainingState = tuple[dict[str, torch.Tensor], dict]
+CheckpointFn = Callable[[int, Callable[[], TrainingState]], None]
+
+
+def training_state(parts: dict, update: int) -> TrainingState:
+    """All that a training loop needs to go on exactly where it stopped, as flat tensors and JSON:
+    each network's weights and buffers, each Adam's moments and step counts, each learning-rate
+    schedule, and torch's random state (every minibatch index and noise sample comes from it)."""
+    tensors = {"rng": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        tensors["cuda_rng"] = torch.cuda.get_rng_state()
+    info = {"update": update}
+    for name, part in parts.items():
+        if isinstance(part, nn.Module):
+            tensors.update({f"{name}.{key}": t for key, t in part.state_dict().items()})
+        elif isinstance(part, torch.optim.Optimizer):
+            state = part.state_dict()
+            tensors.update({f"{name}.{i}.{key}": torch.as_tensor(t) for i, moments in state["state"].items()
+                            for key, t in moments.items()})
+            info[name] = state["param_groups"]
+        else:  # a learning-rate schedule
+            info[name] = part.state_dict()
+    return {key: t.detach().to("cpu", copy=True).contiguous() for key, t in tensors.items()}, info  # a snapshot
+
+
+def restore_training_state(parts: dict, state: TrainingState) -> int:
+    """Put ``training_state``'s state back into ``parts``; returns the update it was taken after."""
+    tensors, info = state
+    for name, part in parts.items():
+        own = {key[len(name) + 1:]: t for key, t in tensors.items() if key.startswith(name + ".")}
+        if isinstance(part, nn.Module):
+            part.load_state_dict(own)
+        elif isinstance(part, torch.optim.Optimizer):
+            moments: dict[int, dict] = {}
+            for key, t in own.items():
+                i, field_name = key.split(".")
+                moments.setdefault(int(i), {})[field_name] = t
+            part.load_state_dict({"state": moments, "param_groups": info[name]})
+        else:
+            part.load_state_dict(info[name])
+    torch.set_rng_state(tensors["rng"])
+    if "cuda_rng" in tensors and torch.cuda.is_available():
+        torch.cuda.set_rng_state(tensors["cuda_rng"])
+    return info["update"]
 
 
 def train(batches: list[dict[str, np.ndarray]], max_action: float, config: BCQConfig, seed: int = 0,
-          device: str = "cpu", progress: ProgressFn | None = None, progress_every: int = 500) -> BCQ:
-    """Train one BCQ per batch, all at once, for ``config.updates`` gradient steps each."""
+          device: str = "cpu", progress: ProgressFn | None = None, progress_every: int = 500,
+          checkpoint: CheckpointFn | None = None, resume: TrainingState | None = None) -> BCQ:
+    """Train one BCQ per batch, all at once, for ``config.updates`` gradient steps each. From a
+    ``resume`` state the training goes on to the very agents an uninterrupted one gives."""
     torch.manual_seed(seed)
     sampler = BatchSampler(batches, device)
     agent = BCQ(sampler.k, batches[0]["obs"].shape[1], batches[0]["actions"].shape[1], max_action,
                 config).to(device)
+    parts = {"agent": agent, "generator_opt": agent.generator_opt, "perturbation_opt": agent.perturbation_opt,
+             "critic_opt": agent.critic_opt}
+    first = 1 if resume is None else restore_training_state(parts, resume) + 1
     start = time.perf_counter()
-    for update in range(1, config.updates + 1):
+    for update in range(first, config.updates + 1):
         losses = agent.update(sampler.sample(config.batch_size, config, agent.generator.latent_dim))
-        if progress and (update % progress_every == 0 or update == config.updates):
-            # the only host sync, once every `progress_every` updates
-            progress(update, {"ups": update / (time.perf_counter() - start),
-                              **{key: value.cpu().numpy() for key, value in losses.items()}})
+        if update % progress_every == 0 or update == config.updates:
+            if progress:  # the only host sync, once every `progress_every` updates
+                progress(update, {"ups": (update - first + 1) / (time.perf_counter() - start),
+                                  **{key: value.cpu().numpy() for key, value in losses.items()}})
+            if checkpoint:
+                checkpoint(update, lambda: training_state(parts, update))  # noqa: B023 (called at once)
     return agent
 
 

@@ -116,6 +116,9 @@ PRECISION = typer.Option("auto", help="fp32, or bf16: SAC and BCQ updates under 
                          "outputs in fp32, about 1.65x faster K = 29 updates on a CPU with AMX (BENCHMARKS.md); "
                          "auto: the preset's choice (bf16 for halfcheetah's default) where the hardware has bf16 "
                          "units, else fp32")
+CHECKPOINT_EVERY = typer.Option(pipeline.CHECKPOINT_EVERY_S, "--checkpoint-every", min=0,
+                                help="seconds between checkpoints inside a phase's training: a kill loses at most "
+                                "about this much, and the same command goes on from the last one")
 OUT = typer.Option(None, help="run folder (default: runs/<family>-n<N>-s<seed>-<time>); an unfinished run "
                    "there is resumed")
 
@@ -145,32 +148,38 @@ def families() -> None:
 
 @app.command()
 def collect(family: str = typer.Argument(..., help=FAMILY), mdps: int = MDPS, preset: str = PRESET,
-            seed: int = SEED, device: str = DEVICE, precision: str = PRECISION, out: Path = OUT) -> None:
+            seed: int = SEED, device: str = DEVICE, precision: str = PRECISION, out: Path = OUT,
+            checkpoint_every: float = CHECKPOINT_EVERY) -> None:
     """Phase 0: train SAC online on each train MDP and keep its replay buffer as the data."""
     with one_line_errors():
         run = start_run(family, mdps, preset, seed, device, out, precision)
+        run.checkpoint_every_s = checkpoint_every
         with RichProgress() as progress:
             pipeline.collect(run, progress)
     console.print(f"buffers in {run.path / 'buffers'}")
 
 
-def one_phase(run: Path, phase, device: str) -> None:
+def one_phase(run: Path, phase, device: str, checkpoint_every: float) -> None:
     """One phase on an existing run folder, as its own command."""
     with one_line_errors(), RichProgress() as progress:
-        phase(pipeline.Run.open(run, device), progress)
+        folder = pipeline.Run.open(run, device)
+        folder.checkpoint_every_s = checkpoint_every
+        phase(folder, progress)
 
 
 @app.command()
-def extract(run: Path = typer.Argument(..., help="a run folder with buffers"), device: str = DEVICE) -> None:
+def extract(run: Path = typer.Argument(..., help="a run folder with buffers"), device: str = DEVICE,
+            checkpoint_every: float = CHECKPOINT_EVERY) -> None:
     """Phase 1: teachers per MDP (BCQ, or Batch SAC for the toy) and the Batch SAC baseline."""
-    one_phase(run, pipeline.extract, device)
+    one_phase(run, pipeline.extract, device, checkpoint_every)
     console.print(f"teachers in {run / 'teachers'}")
 
 
 @app.command()
-def distill(run: Path = typer.Argument(..., help="a run folder with teachers"), device: str = DEVICE) -> None:
+def distill(run: Path = typer.Argument(..., help="a run folder with teachers"), device: str = DEVICE,
+            checkpoint_every: float = CHECKPOINT_EVERY) -> None:
     """Phase 2: distil the teachers into one tiMe model conditioned on an inferred MDP embedding."""
-    one_phase(run, pipeline.distill, device)
+    one_phase(run, pipeline.distill, device, checkpoint_every)
     console.print(f"model in {run / 'model'}")
 
 
@@ -181,11 +190,12 @@ def evaluate(
     episodes: int = typer.Option(None, help="episodes per task (default: the preset's)"),
     oracle: bool = typer.Option(False, "--oracle", help="first train the oracle (SAC from scratch on each "
                                 "test task, the collect budget) if the run has none"),
-    device: str = DEVICE,
+    device: str = DEVICE, checkpoint_every: float = CHECKPOINT_EVERY,
 ) -> None:
     """Zero-shot evaluation: tiMe, each MDP's teacher, the oracle, the context-free baselines, random."""
     with one_line_errors():
         folder = pipeline.Run.open(run, device)
+        folder.checkpoint_every_s = checkpoint_every
         pipeline.checked_episodes(episodes, folder.config)
         with RichProgress() as progress:
             if oracle:
@@ -241,13 +251,14 @@ def report_command(runs: list[Path] = typer.Argument(..., help="run folder(s) wi
 @app.command()
 def run(
     family: str = typer.Argument("point", help=FAMILY), mdps: int = MDPS, preset: str = PRESET, seed: int = SEED,
-    device: str = DEVICE, precision: str = PRECISION, out: Path = OUT,
+    device: str = DEVICE, precision: str = PRECISION, out: Path = OUT, checkpoint_every: float = CHECKPOINT_EVERY,
     oracle: bool = typer.Option(True, help="train the oracle (SAC from scratch on each test task) that "
                                 "normalized scores are measured against"),
 ) -> None:
     """The whole pipeline: collect -> extract -> distill -> oracle -> evaluate -> diagnose -> report."""
     with one_line_errors():
         folder = start_run(family, mdps, preset, seed, device, out, precision)
+        folder.checkpoint_every_s = checkpoint_every
         with RichProgress() as progress:
             for phase in pipeline.PHASES:
                 if oracle or phase is not pipeline.oracle:

@@ -32,6 +32,9 @@ from typing import Any, Protocol
 import gymnasium as gym
 import numpy as np
 import torch
+from safetensors import safe_open
+from safetensors.torch import load_file
+from safetensors.torch import save as safetensors_bytes
 
 import bcq
 import envs
@@ -352,10 +355,12 @@ def checked(read, *args):
 
 
 class Run:
-    """A run folder: its config, its done marks (``phases.json``) and the files the phases share."""
+    """A run folder: its config, its done marks (``phases.json``) and the files the phases share.
+    ``checkpoint_every_s`` is how often a long training inside a phase saves its state."""
 
     def __init__(self, path: Path, config: dict):
         self.path, self.config = path, config
+        self.checkpoint_every_s = CHECKPOINT_EVERY_S
 
     @classmethod
     def prepare(cls, family: str, mdps: int | None, preset: str, seed: int, device: str,
@@ -536,6 +541,57 @@ class Run:
         return agent
 
 
+# --------------------------------------------------------------------------- checkpoints
+
+# A phase killed halfway loses at most about this much of its training (a setting: --checkpoint-every).
+CHECKPOINT_EVERY_S = 300.0
+
+
+def report_every(updates: int) -> int:
+    """Updates between progress reports (and checkpoint chances): about 20 per training, at most 500."""
+    return max(1, min(500, updates // 20))
+
+
+class Checkpoints:
+    """One training's state inside a phase, RUN/checkpoints/<name>.safetensors: written at the
+    training's progress reports once ``run.checkpoint_every_s`` has passed since the last, and at its
+    end, so that a phase killed halfway goes on from there to the same bytes as an uninterrupted
+    run, and a training already finished is not redone when a later one of its phase is killed.
+    ``extra`` holds lists the pipeline fills beside the training (curve rows); they are saved with
+    the state and filled back in by ``resume``. The phase deletes its checkpoints once it is done."""
+
+    def __init__(self, run: Run, progress: Progress, name: str, total: int, extra: dict[str, list] | None = None):
+        self.run, self.progress, self.name, self.total, self.extra = run, progress, name, total, extra or {}
+        self.file = f"checkpoints/{name}.safetensors"
+        self.last = time.monotonic()
+
+    def resume(self) -> sac.TrainingState | None:
+        path = self.run.path / self.file
+        if not path.exists():
+            return None
+        try:
+            with safe_open(str(path), framework="pt") as f:
+                info = json.loads(f.metadata()["state"])
+            tensors = load_file(str(path))
+            for key, rows in info.pop("extra").items():
+                self.extra[key][:] = rows
+        except Exception as e:  # safetensors, json and a wrong layout each raise their own kinds
+            raise BadInput(f"{path} is damaged ({str(e).splitlines()[0]}); delete it to redo that training "
+                           "from its start") from None
+        self.progress.note(f"{self.name}: going on from its checkpoint at {info['update']} of {self.total} "
+                           f"({self.file})")
+        return tensors, info
+
+    def __call__(self, update: int, state: Callable[[], sac.TrainingState]) -> None:
+        if update < self.total and time.monotonic() - self.last < self.run.checkpoint_every_s:
+            return
+        tensors, info = state()
+        self.run.folder("checkpoints")
+        metadata = {"state": json.dumps({**info, "extra": self.extra})}
+        self.run.write(self.file, safetensors_bytes(tensors, metadata=metadata))
+        self.last = time.monotonic()
+
+
 # --------------------------------------------------------------------------- phases
 
 
@@ -557,6 +613,8 @@ def phase(name: str, needs: str | None = None, note: str = "{name}: already done
             except OSError as e:  # what the phase wrote before stays; it is not marked done
                 raise BadInput(f"{name}: {cannot_write(e)}") from None
             run.mark_done(name, time.perf_counter() - start)
+            for checkpoint in (run.path / "checkpoints").glob(f"{name}*.safetensors"):
+                checkpoint.unlink()
         return run_phase
     return wrap
 
@@ -572,11 +630,13 @@ def save(name: str, network: torch.nn.Module, save_file, path: Path) -> None:
     save_file(network, path)
 
 
-def sac_online(run: Run, progress: Progress, description: str, tasks: list[float], seed: int,
+def sac_online(run: Run, progress: Progress, name: str, description: str, tasks: list[float],
                show_eval: bool = False):
-    """SAC from scratch on each of ``tasks`` with the collect phase's settings: (agent, buffer, curve)."""
+    """SAC from scratch on each of ``tasks`` with the collect phase's settings, seeded by the run's
+    seed for ``name``, with checkpoints: (agent, buffer, curve)."""
     sac_cfg = sac.SACConfig(**run.config["phases"]["collect"])
     bar = progress.bar(description, sac_cfg.total_steps)
+    checkpoints = Checkpoints(run, progress, name, sac_cfg.total_steps)
     last_eval = ""
 
     def on_progress(step: int, info: dict) -> None:
@@ -587,15 +647,15 @@ def sac_online(run: Run, progress: Progress, description: str, tasks: list[float
         progress.update(bar, step, f"{status}  {last_eval}" if show_eval else status)
 
     env_kwargs = [{run.config["parameter"]: task} for task in tasks]
-    return sac.train_online(run.config["env_id"], env_kwargs, sac_cfg, seed, run.config["device"], on_progress)
+    return sac.train_online(run.config["env_id"], env_kwargs, sac_cfg, run.seed(name), run.config["device"],
+                            on_progress, checkpoints, checkpoints.resume())
 
 
 @phase("collect", note="collect: already done in {run}")
 def collect(run: Run, progress: Progress) -> None:
     """Phase 0: online SAC on every train MDP; each replay buffer becomes that MDP's batch."""
     config = run.config
-    _, buffer, curve = sac_online(run, progress, "collect (SAC)", config["train_tasks"], run.seed("collect"),
-                                  show_eval=True)
+    _, buffer, curve = sac_online(run, progress, "collect", "collect (SAC)", config["train_tasks"], show_eval=True)
     for k, task in enumerate(config["train_tasks"]):
         batch = buffer.to_numpy(k)
         sac.save_batch(run.folder("buffers") / f"task_{k:02d}.npz", batch)
@@ -607,19 +667,24 @@ def collect(run: Run, progress: Progress) -> None:
         run.write(f"curves/task_{k:02d}.csv", "env_steps,eval_return\n" + rows)
 
 
-def batch_sac(batches, settings: dict, max_action: float, seed: int, device: str, progress: Progress,
-              description: str, on_chunk=None, chunks: int = 1) -> sac.SAC:
-    """Batch SAC (paper section 5.1) with a bar: one agent per given batch, trained with no env at all."""
-    bar = progress.bar(description, settings["updates"])
-    return sac.train_batch_agents(batches, -max_action, max_action, sac.SACConfig(**settings["sac"]),
-                                  settings["updates"], seed, device, rate(progress, bar, description), on_chunk,
-                                  chunks)
+def batch_sac(run: Run, progress: Progress, name: str, description: str, batches, settings: dict,
+              max_action: float, on_chunk=None, chunks: int = 1, extra: dict | None = None) -> sac.SAC:
+    """Batch SAC (paper section 5.1) with a bar and checkpoints: one agent per given batch, trained
+    with no env at all, seeded by the run's seed for ``name``."""
+    updates = settings["updates"]
+    bar = progress.bar(description, updates)
+    checkpoints = Checkpoints(run, progress, f"extract-{name}", updates, extra)
+    return sac.train_batch_agents(batches, -max_action, max_action, sac.SACConfig(**settings["sac"]), updates,
+                                  run.seed(name), run.config["device"], rate(progress, bar, description), on_chunk,
+                                  chunks, report_every(updates), checkpoints, checkpoints.resume())
 
 
-def bcq_agents(batches, cfg: bcq.BCQConfig, max_action: float, seed: int, device: str, progress: Progress,
-               description: str) -> bcq.BCQ:
+def bcq_agents(run: Run, progress: Progress, name: str, description: str, batches, cfg: bcq.BCQConfig,
+               max_action: float) -> bcq.BCQ:
     bar = progress.bar(description, cfg.updates)
-    return bcq.train(batches, max_action, cfg, seed, device, rate(progress, bar, description))
+    checkpoints = Checkpoints(run, progress, f"extract-{name}", cfg.updates)
+    return bcq.train(batches, max_action, cfg, run.seed(name), run.config["device"],
+                     rate(progress, bar, description), report_every(cfg.updates), checkpoints, checkpoints.resume())
 
 
 @phase("extract")
@@ -628,16 +693,15 @@ def extract(run: Run, progress: Progress) -> None:
     config = run.config
     batches = run.buffers(progress)
     _, _, max_action = run.spaces()
-    settings, device = config["phases"]["extract"], config["device"]
+    settings = config["phases"]["extract"]
     teachers, baselines = run.folder("teachers"), run.folder("baselines")
     teacher = settings["teacher"]
     if teacher["kind"] == "bcq":
         cfg = bcq.BCQConfig(**teacher["bcq"])
-        agent = bcq_agents(batches, cfg, max_action, run.seed("teachers"), device, progress, "extract: BCQ teachers")
+        agent = bcq_agents(run, progress, "teachers", "extract: BCQ teachers", batches, cfg, max_action)
         save("BCQ teachers", agent, bcq.save_agent, teachers / "teachers.safetensors")
     else:
-        agent = batch_sac(batches, teacher, max_action, run.seed("teachers"), device, progress,
-                          "extract: Batch SAC teachers")
+        agent = batch_sac(run, progress, "teachers", "extract: Batch SAC teachers", batches, teacher, max_action)
         save("Batch SAC teachers", agent, sac.save_agent, teachers / "teachers.safetensors")
 
     # The baseline that shows MDP mis-identification: Batch SAC on all batches merged, no task
@@ -645,7 +709,7 @@ def extract(run: Run, progress: Progress) -> None:
     # is set against the discounted return it actually gets there.
     merged = {key: np.concatenate([b[key] for b in batches]) for key in sac.BUFFER_KEYS}
     env_kwargs = [{config["parameter"]: task} for task in config["train_tasks"]]
-    rows = ["updates,task,value_estimate,discounted_return,return"]
+    rows: list[str] = []
 
     def value_check(updates: int, agent: sac.SAC) -> None:
         result = tiMe.run_episodes(tiMe.MemorylessPolicy(lambda o: agent.act(o, deterministic=True)),
@@ -655,15 +719,15 @@ def extract(run: Run, progress: Progress) -> None:
                                           result["discounted_returns"][:, 0], result["returns"][:, 0]):
             rows.append(f"{updates},{task:.6g},{value:.6g},{disc:.6g},{ret:.6g}")
 
-    baseline = batch_sac([merged], settings["batch_sac"], max_action, run.seed("batch_sac"), device, progress,
-                         "extract: Batch SAC (merged)", value_check, chunks=10)
+    baseline = batch_sac(run, progress, "batch_sac", "extract: Batch SAC (merged)", [merged], settings["batch_sac"],
+                         max_action, value_check, chunks=10, extra={"rows": rows})
     save("Batch SAC baseline", baseline, sac.save_agent, baselines / "batch_sac.safetensors")
     run.folder("curves")
-    run.write("curves/batch_sac_value.csv", "\n".join(rows) + "\n")
+    run.write("curves/batch_sac_value.csv", "\n".join(["updates,task,value_estimate,discounted_return,return", *rows])
+              + "\n")
     if teacher["kind"] == "bcq":
         # The second context-free baseline: one BCQ, with the teachers' settings, on all batches merged.
-        merged_bcq = bcq_agents([merged], cfg, max_action, run.seed("bcq_merged"), device, progress,
-                                "extract: BCQ (merged)")
+        merged_bcq = bcq_agents(run, progress, "bcq_merged", "extract: BCQ (merged)", [merged], cfg, max_action)
         save("merged BCQ baseline", merged_bcq, bcq.save_agent, baselines / "bcq_merged.safetensors")
 
 
@@ -686,9 +750,9 @@ def distill(run: Run, progress: Progress) -> None:
         curve.append({"update": update, **info})
         progress.update(bar, update, f"{info['ups']:.0f} updates/s, Q_S loss {info['q']:.3g}")
 
-    # about 20 points on the curve, at most every 500 updates
+    checkpoints = Checkpoints(run, progress, "distill", cfg.updates, {"curve": curve})
     model = tiMe.train(train, teachers, max_action, cfg, seed, run.config["device"], on_progress,
-                       progress_every=max(1, min(500, cfg.updates // 20)))
+                       report_every(cfg.updates), checkpoints, checkpoints.resume())
     save("tiMe model", model, tiMe.save_model, run.folder("model") / "time.safetensors")
     columns = list(curve[0])
     run.folder("curves")
@@ -707,7 +771,7 @@ def oracle(run: Run, progress: Progress) -> None:
     """The paper's comparison: SAC trained online from scratch on each test task, with the per-MDP
     budget of the collect phase. It is the normalized score's reference and never trains tiMe."""
     tasks = run.config["test_tasks"]
-    agent, _, curve = sac_online(run, progress, "oracle: SAC on the test tasks", tasks, run.seed("oracle"))
+    agent, _, curve = sac_online(run, progress, "oracle", "oracle: SAC on the test tasks", tasks)
     save("oracle", agent, sac.save_agent, run.folder("oracle") / "oracle.safetensors")
     rows = "".join(f"{int(row[0])},{task:.6g},{row[1 + k]:.6g}\n" for k, task in enumerate(tasks) for row in curve)
     run.folder("curves")

@@ -387,12 +387,64 @@ def evaluate(agent: SAC, envs: gym.vector.VectorEnv, episodes: int, seed: int) -
 
 
 ProgressFn = Callable[[int, dict], None]
+# ``checkpoint(update, state)`` is offered the training's state at every progress report and at the
+# end; it calls ``state()`` (tensors, info) only when it keeps one. ``resume`` hands such a state back.
+TrainingState = tuple[dict[str, torch.Tensor], dict]
+CheckpointFn = Callable[[int, Callable[[], TrainingState]], None]
+
+
+def training_state(parts: dict, update: int) -> TrainingState:
+    """All that a training loop needs to go on exactly where it stopped, as flat tensors and JSON:
+    each network's weights and buffers, each Adam's moments and step counts, each learning-rate
+    schedule, and torch's random state (every minibatch index and noise sample comes from it)."""
+    tensors = {"rng": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        tensors["cuda_rng"] = torch.cuda.get_rng_state()
+    info = {"update": update}
+    for name, part in parts.items():
+        if isinstance(part, nn.Module):
+            tensors.update({f"{name}.{key}": t for key, t in part.state_dict().items()})
+        elif isinstance(part, torch.optim.Optimizer):
+            state = part.state_dict()
+            tensors.update({f"{name}.{i}.{key}": torch.as_tensor(t) for i, moments in state["state"].items()
+                            for key, t in moments.items()})
+            info[name] = state["param_groups"]
+        else:  # a learning-rate schedule
+            info[name] = part.state_dict()
+    return {key: t.detach().to("cpu", copy=True).contiguous() for key, t in tensors.items()}, info  # a snapshot
+
+
+def restore_training_state(parts: dict, state: TrainingState) -> int:
+    """Put ``training_state``'s state back into ``parts``; returns the update it was taken after."""
+    tensors, info = state
+    for name, part in parts.items():
+        own = {key[len(name) + 1:]: t for key, t in tensors.items() if key.startswith(name + ".")}
+        if isinstance(part, nn.Module):
+            part.load_state_dict(own)
+        elif isinstance(part, torch.optim.Optimizer):
+            moments: dict[int, dict] = {}
+            for key, t in own.items():
+                i, field_name = key.split(".")
+                moments.setdefault(int(i), {})[field_name] = t
+            part.load_state_dict({"state": moments, "param_groups": info[name]})
+        else:
+            part.load_state_dict(info[name])
+    torch.set_rng_state(tensors["rng"])
+    if "cuda_rng" in tensors and torch.cuda.is_available():
+        torch.cuda.set_rng_state(tensors["cuda_rng"])
+    return info["update"]
 
 
 def train_online(env_id: str, env_kwargs: list[dict], config: SACConfig, seed: int = 0,
-                 device: str = "cpu", progress: ProgressFn | None = None):
+                 device: str = "cpu", progress: ProgressFn | None = None, checkpoint: CheckpointFn | None = None,
+                 resume: TrainingState | None = None):
     """Train one SAC per MDP online, all at once. Returns (agent, buffer, curve) where
-    ``curve`` is an array [evaluations, 1 + K]: env steps, then each MDP's mean eval return."""
+    ``curve`` is an array [evaluations, 1 + K]: env steps, then each MDP's mean eval return.
+
+    ``checkpoint`` is offered the state (agents, Adam, replay buffers, random states, counters) at
+    every progress report. A ``resume`` goes on from such a state at an episode boundary: the envs'
+    own states are not kept, so each MDP's episode that was running is cut there (its last
+    transition marked truncated) and a new one starts."""
     torch.manual_seed(seed)
     np.random.seed(seed)
     envs = make_vector_env(env_id, env_kwargs)
@@ -401,11 +453,38 @@ def train_online(env_id: str, env_kwargs: list[dict], config: SACConfig, seed: i
     space = envs.single_action_space
     obs_dim, act_dim = envs.single_observation_space.shape[0], space.shape[0]
     agent = SAC(k, obs_dim, act_dim, space.low, space.high, config).to(device)
+    parts = {"agent": agent, "actor_opt": agent.actor_opt, "critic_opt": agent.critic_opt,
+             "alpha_opt": agent.alpha_opt}
     buffer = ReplayBuffer(k, config.total_steps, obs_dim, act_dim, device)
     envs.action_space.seed(seed)
     obs, _ = envs.reset(seed=seed)
-    curve, updates_done, start = [], 0, time.perf_counter()
-    for step in range(1, config.total_steps + 1):
+    curve, updates_done, first = [], 0, 1
+    if resume is not None:
+        tensors, info = resume
+        first = restore_training_state(parts, resume) + 1
+        for key, value in buffer.data.items():
+            value[:, :first - 1] = tensors[f"buffer.{key}"].to(device)
+        buffer.position, last = first - 1, first - 2
+        buffer.sizes.fill_(buffer.position)
+        # the episode running at the checkpoint ends there (truncated), unless it just terminated
+        cut = buffer.data["truncations"][:, last]
+        cut.copy_(torch.maximum(cut, 1 - buffer.data["terminations"][:, last]))
+        curve, updates_done = info["curve"], info["updates_done"]
+        np.random.set_state(("MT19937", tensors["numpy_rng"].numpy().astype(np.uint32), *info["numpy_rng"]))
+        envs.action_space.np_random.bit_generator.state = info["action_rng"]
+        obs, _ = envs.reset(seed=seed + first)
+
+    def state(step: int) -> TrainingState:
+        tensors, info = training_state(parts, step)
+        _, keys, *rest = np.random.get_state()
+        tensors["numpy_rng"] = torch.as_tensor(keys.astype(np.int64))
+        tensors.update({f"buffer.{key}": value[:, :step].to("cpu", copy=True) for key, value in buffer.data.items()})
+        info.update(curve=curve, updates_done=updates_done, numpy_rng=rest,
+                    action_rng=envs.action_space.np_random.bit_generator.state)
+        return tensors, info
+
+    start = time.perf_counter()
+    for step in range(first, config.total_steps + 1):
         if step <= config.learning_starts:
             actions = envs.action_space.sample()
         else:
@@ -423,49 +502,61 @@ def train_online(env_id: str, env_kwargs: list[dict], config: SACConfig, seed: i
             while updates_done < due:
                 agent.update(buffer.sample(config.batch_size))
                 updates_done += 1
+        sps = (step - first + 1) / (time.perf_counter() - start)
         if step % config.eval_every == 0 or step == config.total_steps:
             returns = evaluate(agent, eval_envs, config.eval_episodes, seed + 10_000)
-            curve.append([step, *returns])
+            curve.append([step, *returns.tolist()])
             if progress:
-                progress(step, {"sps": step / (time.perf_counter() - start),
-                                "eval_return": returns, "updates": updates_done})
+                progress(step, {"sps": sps, "eval_return": returns, "updates": updates_done})
         elif progress and step % 100 == 0:
-            progress(step, {"sps": step / (time.perf_counter() - start), "updates": updates_done})
+            progress(step, {"sps": sps, "updates": updates_done})
+        if checkpoint and (step % 100 == 0 or step == config.total_steps):
+            checkpoint(step, lambda: state(step))  # noqa: B023 (called at once)
     envs.close()
     eval_envs.close()
     return agent, buffer, np.asarray(curve, dtype=np.float64)
 
 
 def train_batch(agent: SAC, buffer: ReplayBuffer, updates: int, progress: ProgressFn | None = None,
-                progress_every: int = 500) -> SAC:
-    """Batch SAC: ``updates`` gradient steps of every agent on its fixed buffer, no env at all."""
+                progress_every: int = 500, first: int = 1, after: Callable[[int], None] | None = None) -> SAC:
+    """Batch SAC: gradient steps ``first`` .. ``updates`` of every agent on its fixed buffer, no env
+    at all; ``after(update)`` runs after each."""
     start = time.perf_counter()
-    for update in range(1, updates + 1):
+    for update in range(first, updates + 1):
         losses = agent.update(buffer.sample(agent.config.batch_size))
         if progress and (update % progress_every == 0 or update == updates):
             # the only host sync, once every `progress_every` updates
-            progress(update, {"ups": update / (time.perf_counter() - start),
+            progress(update, {"ups": (update - first + 1) / (time.perf_counter() - start),
                               **{key: value.cpu().numpy() for key, value in losses.items()}})
+        if after:
+            after(update)
     return agent
 
 
 def train_batch_agents(batches: list[dict[str, np.ndarray]], low, high, config: SACConfig, updates: int,
                        seed: int = 0, device: str = "cpu", progress: ProgressFn | None = None,
-                       on_chunk: Callable[[int, SAC], None] | None = None, chunks: int = 1) -> SAC:
+                       on_chunk: Callable[[int, SAC], None] | None = None, chunks: int = 1,
+                       progress_every: int = 500, checkpoint: CheckpointFn | None = None,
+                       resume: TrainingState | None = None) -> SAC:
     """Batch SAC (paper section 5.1): one agent per batch (dicts of arrays with ``BUFFER_KEYS``), each
     trained for ``updates`` gradient steps on its batch alone, with no env at all. ``on_chunk(updates
-    done, agent)`` runs after each of ``chunks`` equal shares of the updates."""
+    done, agent)`` runs after each of ``chunks`` equal shares of the updates. From a ``resume`` state
+    the training goes on to the very agent an uninterrupted one gives."""
     torch.manual_seed(seed)
     buffer = ReplayBuffer.from_batches(batches, device)
     agent = SAC(buffer.k, batches[0]["obs"].shape[1], buffer.act_dim, low, high, config).to(device)
-    done = 0
-    for chunk in range(1, chunks + 1):
-        n = updates * chunk // chunks - done
-        train_batch(agent, buffer, n, progress and (lambda u, info, base=done: progress(base + u, info)))
-        done += n
-        if on_chunk:
-            on_chunk(done, agent)
-    return agent
+    parts = {"agent": agent, "actor_opt": agent.actor_opt, "critic_opt": agent.critic_opt,
+             "alpha_opt": agent.alpha_opt}
+    first = 1 if resume is None else restore_training_state(parts, resume) + 1
+    chunk_ends = {updates * chunk // chunks for chunk in range(1, chunks + 1)}
+
+    def after(update: int) -> None:
+        if on_chunk and update in chunk_ends:
+            on_chunk(update, agent)
+        if checkpoint and (update % progress_every == 0 or update == updates):
+            checkpoint(update, lambda: training_state(parts, update))
+
+    return train_batch(agent, buffer, updates, progress, progress_every, first, after)
 
 
 # --------------------------------------------------------------------------- saving

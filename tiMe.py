@@ -376,12 +376,15 @@ def loss_terms(model: TiMe, teachers: Teachers, batch: dict[str, torch.Tensor]) 
 
 def train(batches: list[dict[str, np.ndarray]], teachers: Teachers, max_action: float,
           config: TiMeConfig, seed: int = 0, device: str = "cpu", progress: ProgressFn | None = None,
-          progress_every: int = 500) -> TiMe:
+          progress_every: int = 500, checkpoint: sac.CheckpointFn | None = None,
+          resume: sac.TrainingState | None = None) -> TiMe:
     """Distil the K teachers into one TiMe model (Algorithm 1, lines 2-13).
 
     ``progress(update, info)`` is called every ``progress_every`` updates and at the last one;
     ``info`` holds each loss term averaged over the updates since the previous call, the learning
-    rate and the updates/s so far."""
+    rate and the updates/s so far. ``checkpoint`` is offered the training's state at the same
+    points, and from a ``resume`` state the training goes on to the very model an uninterrupted
+    one gives."""
     torch.manual_seed(seed)
     if len(batches) != teachers.k:
         raise ValueError(f"{len(batches)} batches but {teachers.k} teachers")
@@ -398,8 +401,10 @@ def train(batches: list[dict[str, np.ndarray]], teachers: Teachers, max_action: 
     # fused: one Adam kernel for all the heads' tensors (the step is a tenth of a toy-size update)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, fused=True)
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, config.updates) if config.cosine_decay else None
+    parts = {"model": model, "optimizer": optimizer, **({"schedule": schedule} if schedule else {})}
+    first = 1 if resume is None else sac.restore_training_state(parts, resume) + 1
     start, sums, since = time.perf_counter(), None, 0
-    for update in range(1, config.updates + 1):
+    for update in range(first, config.updates + 1):
         terms = loss_terms(model, teachers, sampler.sample(config.batch_per_task, config.context_size))
         loss = terms["q"]
         for name, term in terms.items():
@@ -414,11 +419,14 @@ def train(batches: list[dict[str, np.ndarray]], teachers: Teachers, max_action: 
         # summed on the device, read only when reported: no host sync in the loop
         values = torch.stack([term.detach() for term in terms.values()])
         sums, since = (values if sums is None else sums + values), since + 1
-        if progress and (update % progress_every == 0 or update == config.updates):
-            means = (sums / since).tolist()
-            progress(update, {"ups": update / (time.perf_counter() - start),
-                              "lr": optimizer.param_groups[0]["lr"], **dict(zip(terms, means))})
-            sums, since = None, 0
+        if update % progress_every == 0 or update == config.updates:
+            if progress:
+                means = (sums / since).tolist()
+                progress(update, {"ups": (update - first + 1) / (time.perf_counter() - start),
+                                  "lr": optimizer.param_groups[0]["lr"], **dict(zip(terms, means))})
+            sums, since = None, 0  # so a checkpoint here needs no running sums
+            if checkpoint:
+                checkpoint(update, lambda: sac.training_state(parts, update))  # noqa: B023 (called at once)
     return model
 
 

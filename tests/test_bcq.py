@@ -97,10 +97,30 @@ def test_bcq_runs_copied_alone(tmp_path):
 def test_the_parts_bcq_copies_from_sac_are_still_the_same_source():
     """bcq.py and sac.py each run alone, so each holds its own copy of these; they must not drift apart."""
     same = lambda name: inspect.getsource(getattr(sac, name)) == inspect.getsource(getattr(bcq, name))  # noqa: E731
-    for name in ("_doc", "VectorizedLinear", "vectorized_mlp", "load_batch", "write_atomic", "refuse_other_shapes"):
+    for name in ("_doc", "VectorizedLinear", "vectorized_mlp", "load_batch", "write_atomic", "refuse_other_shapes",
+                 "training_state", "restore_training_state"):
         assert same(name), name
     assert inspect.getsource(sac.SAC.autocast) == inspect.getsource(bcq.BCQ.autocast)
     assert sac.BUFFER_KEYS == bcq.BUFFER_KEYS and sac.PRECISIONS == bcq.PRECISIONS
     # BCQ's twin critic also answers Q1 alone (BCQ acts on Q1); apart from that, it is SAC's
     bcq_critic = inspect.getsource(bcq.TwinCritic).replace(inspect.getsource(bcq.TwinCritic.q1), "")
     assert inspect.getsource(sac.TwinCritic).rstrip() == bcq_critic.rstrip()
+
+
+def test_training_resumed_from_a_checkpoint_equals_an_uninterrupted_one():
+    config = replace(bcq.BCQConfig(), hidden1=16, hidden2=16, vae_hidden=16, batch_size=16, updates=40)
+    batches = random_batches(2, 200, 3, 2)
+    whole = bcq.train(batches, 1.0, config, seed=5, progress_every=10)
+    states = {}
+    bcq.train(batches, 1.0, config, seed=5, progress_every=10,
+              checkpoint=lambda update, state: states.setdefault(update, state()))
+    assert sorted(states) == [10, 20, 30, 40]
+    torch.manual_seed(123)  # the resumed training must not depend on the random state it starts in
+    resumed = bcq.train(batches, 1.0, config, seed=5, progress_every=10, resume=states[20])
+    for name, value in whole.state_dict().items():
+        assert torch.equal(value, resumed.state_dict()[name]), name
+    # and it did go on from update 20 rather than redo the start: from update 30 it is the same again
+    again = bcq.train(batches, 1.0, config, seed=5, progress_every=10, resume=states[30],
+                      checkpoint=lambda update, state: states.setdefault(("again", update), state()))
+    assert [key for key in states if isinstance(key, tuple)] == [("again", 40)]
+    assert all(torch.equal(value, again.state_dict()[name]) for name, value in whole.state_dict().items())

@@ -6,8 +6,10 @@ import errno
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
+import time
 import zipfile
 
 import pytest
@@ -63,6 +65,59 @@ def test_a_second_writer_is_refused_and_a_killed_writer_s_lock_is_taken_over(smo
         holder.wait()
     # the kernel dropped the killed holder's lock: the next command just goes on
     assert invoke("diagnose", run, "--episodes", "1").exit_code == 0
+
+
+def killed_when(run, args, checkpoint):
+    """`bmrl ARGS` in its own process, SIGKILLed as soon as RUN/checkpoints/<checkpoint> is written."""
+    process = subprocess.Popen([sys.executable, str(ROOT / "cli.py"), *map(str, args), "--checkpoint-every", "0"],
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    target = run / "checkpoints" / f"{checkpoint}.safetensors"
+    while not target.exists() and process.poll() is None:
+        time.sleep(0.002)
+    process.send_signal(signal.SIGKILL)
+    assert process.wait() == -signal.SIGKILL, "the command ended before its checkpoint"
+
+
+def test_extract_and_distill_killed_inside_a_training_resume_to_the_same_bytes(smoke_run, tmp_path):
+    run = copy_of(smoke_run, tmp_path)
+    done = json.loads((run / "phases.json").read_text())
+    (run / "phases.json").write_text(json.dumps({"collect": done["collect"]}))
+    outputs = ["teachers/teachers.safetensors", "baselines/batch_sac.safetensors", "curves/batch_sac_value.csv",
+               "model/time.safetensors", "model/fidelity.json"]
+    for name in outputs:
+        (run / name).unlink()
+    # extract: killed inside the teachers' training, then inside the merged Batch SAC (the teachers done)
+    killed_when(run, ["extract", run], "extract-teachers")
+    killed_when(run, ["extract", run], "extract-batch_sac")
+    assert list(json.loads((run / "phases.json").read_text())) == ["collect"]
+    result = invoke("extract", run)
+    assert result.exit_code == 0
+    assert "extract-teachers: going on from its checkpoint at 300 of 300" in result.output  # finished: not redone
+    assert "extract-batch_sac: going on from its checkpoint at" in result.output
+    killed_when(run, ["distill", run], "distill")
+    assert "distill" not in json.loads((run / "phases.json").read_text())
+    result = invoke("distill", run)
+    assert result.exit_code == 0 and "distill: going on from its checkpoint at" in result.output
+    for name in outputs:
+        assert (run / name).read_bytes() == (smoke_run / name).read_bytes(), name
+    assert not list((run / "checkpoints").iterdir())  # a finished phase deletes its checkpoints
+
+
+def test_a_collect_killed_halfway_goes_on_from_its_checkpoint_at_an_episode_boundary(tmp_path):
+    run = tmp_path / "collect"
+    killed_when(run, ["collect", "point", "--preset", "smoke", "--out", run], "collect")
+    result = invoke("collect", "point", "--preset", "smoke", "--out", run)
+    assert result.exit_code == 0, result.output
+    resumed_at = int(result.output.split("collect: going on from its checkpoint at ")[1].split()[0])
+    assert 0 < resumed_at < 600
+    for k in range(3):
+        batch = sac.load_batch(run / "buffers" / f"task_{k:02d}.npz")
+        assert len(batch["rewards"]) == 600
+        assert batch["truncations"][resumed_at - 1] == 1  # the episode running at the kill was cut there
+        assert batch["obs"][resumed_at][0] == 0 and batch["obs"][resumed_at][1] == 0  # a new one starts at the origin
+    curve = (run / "curves" / "task_00.csv").read_text().splitlines()
+    assert [row.split(",")[0] for row in curve[1:]] == ["300", "600"]
+    assert not list((run / "checkpoints").iterdir())
 
 
 def test_a_failed_write_is_one_line_and_leaves_no_temp_file(smoke_run, tmp_path, monkeypatch):
