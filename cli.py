@@ -37,14 +37,19 @@ def fail(message: str) -> None:
 @contextmanager
 def one_line_errors():
     """A user mistake or a failure to act on (pipeline.BadInput), or a file that cannot be written
-    outside a phase (a plot), becomes one line on stderr and exit status 2. The command's run folder
-    locks are given back at its end, also to commands that follow in the same process (tests)."""
+    outside a phase (a plot), becomes one line on stderr and exit status 2; Ctrl-C one line and 130.
+    The command's run folder locks are given back at its end, also to commands that follow in the
+    same process (tests)."""
     try:
         yield
     except pipeline.BadInput as e:
         fail(str(e))
     except OSError as e:
         fail(pipeline.cannot_write(e))
+    except KeyboardInterrupt:  # Ctrl-C: no traceback, and the way on
+        error_console.print("[bold red]interrupted:[/] finished phases and each training's last checkpoint are "
+                            "kept; the same command goes on from there", highlight=False, soft_wrap=True)
+        raise typer.Exit(130) from None
     finally:
         pipeline.release_locks()
 

@@ -239,3 +239,16 @@ def test_sizes_no_one_means_are_refused_before_anything_is_allocated(smoke_run, 
             archive.writestr(name, data)
     (run / "phases.json").write_text(json.dumps({"collect": {"wall_s": 1}}))
     assert_bad_input(invoke("extract", run), "obs claims shape (1000000000000, 2)")
+
+
+def test_ctrl_c_is_one_line_that_says_how_to_go_on(tmp_path):
+    process = subprocess.Popen([sys.executable, str(ROOT / "cli.py"), "collect", "point", "--preset", "smoke",
+                                "--out", str(tmp_path / "run"), "--checkpoint-every", "0"],
+                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    while not (tmp_path / "run" / "checkpoints").exists() and process.poll() is None:
+        time.sleep(0.002)
+    process.send_signal(signal.SIGINT)
+    _, stderr = process.communicate(timeout=60)
+    assert process.returncode == 130, stderr
+    assert stderr.strip().splitlines() == ["interrupted: finished phases and each training's last checkpoint are "
+                                           "kept; the same command goes on from there"]
