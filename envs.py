@@ -1,6 +1,7 @@
-"""Task families of bmrl: families of related MDPs that differ only in their reward.
+"""Task families of bmrl: families of related MDPs that differ in their reward or in their dynamics.
 
-Each family is a gymnasium env whose task parameter is a constructor keyword:
+Each family is a gymnasium env whose task parameter is a constructor keyword. Three families vary
+the reward only:
 
 - ``bmrl/PointGoal-v0`` (``goal_angle``): the toy of the paper's section 5.1. A point mass starts
   at the origin and moves by (dx, dy) each step; the goal lies on the upper half circle of
@@ -10,8 +11,38 @@ Each family is a gymnasium env whose task parameter is a constructor keyword:
 - ``bmrl/HalfCheetahVel-v0`` (``target_velocity``): HalfCheetah-v5 with the reward
   -|v - v*| - 0.05 * ||a||^2, no termination, 200 steps.
 
-v is the forward velocity that gymnasium reports as ``info["x_velocity"]``. ``FAMILIES`` describes
-each family (interval, default number of train MDPs, unseen test tasks) for the rest of bmrl.
+v is the forward velocity that gymnasium reports as ``info["x_velocity"]``. Two families vary the
+dynamics and keep one reward function, so the MDP must be read from (s, a, s') alone:
+
+- ``bmrl/Thermostat-v0`` (``heat_loss``, UA in kW/K): a small, light greenhouse heated by an air
+  heater over one day, 96 steps of dt = 0.25 h from midnight. First-order thermal model, solved
+  exactly over each step with the outdoor temperature and the heater power held::
+
+      T' = T_out + (T - T_out) * rho + (P / UA) * (1 - rho),    rho = exp(-UA * dt / C)
+
+  T indoor and T_out outdoor temperature (°C), C = 0.01 kWh/K the thermal mass (about the air's:
+  the indoor temperature settles within a step), UA the heat-loss coefficient of the building's
+  cover (the task: 0.1 kW/K for a double skin with a thermal screen, 0.4 for a single film), P the
+  heater power (kW) = 12 * (a + 1) / 2 for the action a in [-1, 1]. Outdoors follows a daily cycle,
+  T_out(h) = T_mean + 4 cos(2 pi (h - 15) / 24) at hour h (coldest at 03:00), with T_mean drawn
+  from U[-5, 8] and the initial T from U[12, 22] at each reset. Observation (T, T_out,
+  sin(2 pi h / 24), cos(2 pi h / 24)); reward -|T' - 20| - 0.05 * P (°C off the setpoint after the
+  step, and the energy at 0.05 per kW), the same in every building. The heat that holds the
+  setpoint, UA * (20 - T_out), differs fourfold across the interval at the same observation, and a
+  memoryless controller cannot correct it by feedback: gains high enough to matter make the lightly
+  damped buildings oscillate. Measured on the 8 train buildings over 32 days, for clipped
+  controllers a = g0 + g1 (20 - T) + g2 (20 - T_out) (a class that holds each building's own
+  deadbeat controller, which lands on 20 °C in one step): the one with the best mean return over
+  all buildings scores (R - R_random) / (R_own - R_random) = 0.63 on average, 0.08 in the leakiest
+  building, with returns -473 against -22 for the buildings' own (random -1900) on a grid search
+  (``tests/test_envs.py``); a Nelder-Mead search over the same class, on 32 days of its own, finds
+  one of mean return -453 (0.75 on average, 0.56 and 0.61 at the interval's ends).
+- ``bmrl/HalfCheetahMass-v0`` (``mass_scale``): HalfCheetah-v5 with every body's mass multiplied by
+  ``mass_scale`` (in the compiled MuJoCo model at construction; gymnasium's XML is not touched, and
+  the inertias keep their defaults), its own forward reward x_velocity - 0.1 * ||a||^2, 200 steps.
+
+``FAMILIES`` describes each family (interval, default number of train MDPs, unseen test tasks) for
+the rest of bmrl.
 
 This file imports nothing from the project: copy it anywhere, ``import envs`` registers the ids.
 """
@@ -108,6 +139,76 @@ class HalfCheetahVel(HalfCheetahEnv):
         }
 
 
+class HalfCheetahMass(HalfCheetahEnv):
+    """HalfCheetah-v5 with every body's mass scaled by ``mass_scale``; reward and spaces unchanged."""
+
+    def __init__(self, mass_scale: float = 1.0, **kwargs):
+        if not mass_scale > 0:
+            raise ValueError(f"mass_scale must be positive, got {mass_scale}")
+        super().__init__(**kwargs)
+        self.mass_scale = float(mass_scale)
+        self.model.body_mass[:] *= self.mass_scale
+
+
+class Thermostat(gym.Env):
+    """One day of a heated greenhouse whose cover loses ``heat_loss`` kW per kelvin (module docstring)."""
+
+    metadata = {"render_modes": []}
+    setpoint = 20.0  # °C
+    dt = 0.25  # h per step: 96 steps make the day
+    thermal_mass = 0.01  # kWh/K
+    max_power = 12.0  # kW: holds the setpoint at the coldest hour in the leakiest building
+    energy_price = 0.05  # reward per kW of heater power, per step
+    daily_swing = 4.0  # K, the outdoor cycle's amplitude
+
+    def __init__(self, heat_loss: float = 0.25):
+        if not heat_loss > 0:
+            raise ValueError(f"heat_loss must be positive, got {heat_loss}")
+        self.heat_loss = float(heat_loss)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(4,), dtype=np.float32)
+        self.indoor, self.outdoor_mean, self.step_index = self.setpoint, 0.0, 0
+
+    def outdoor(self, hour: float) -> float:
+        return float(self.outdoor_mean + self.daily_swing * np.cos(2 * np.pi * (hour - 15.0) / 24.0))
+
+    @staticmethod
+    def power(action) -> float:
+        """Heater power in kW for an action in [-1, 1] (clipped)."""
+        level = float(np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[0], -1.0, 1.0))
+        return Thermostat.max_power * (level + 1) / 2
+
+    @staticmethod
+    def next_indoor(indoor, outdoor, power, heat_loss):
+        """The first-order model solved over one step: relaxation toward T_out + P / UA (numbers or
+        arrays of them)."""
+        rho = np.exp(-heat_loss * Thermostat.dt / Thermostat.thermal_mass)
+        return outdoor + (indoor - outdoor) * rho + power / heat_loss * (1 - rho)
+
+    def observe(self) -> np.ndarray:
+        hour = self.step_index * self.dt
+        phase = 2 * np.pi * hour / 24.0
+        return np.array([self.indoor, self.outdoor(hour), np.sin(phase), np.cos(phase)], dtype=np.float32)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self.outdoor_mean = float(self.np_random.uniform(-5.0, 8.0))
+        self.indoor = float(self.np_random.uniform(12.0, 22.0))
+        self.step_index = 0
+        return self.observe(), {"heat_loss": self.heat_loss}
+
+    def step(self, action):
+        power = self.power(action)
+        outdoor = self.outdoor(self.step_index * self.dt)
+        self.indoor = float(self.next_indoor(self.indoor, outdoor, power, self.heat_loss))
+        self.step_index += 1
+        error = abs(self.indoor - self.setpoint)
+        reward = -error - self.energy_price * power
+        info = {"heat_loss": self.heat_loss, "power_kw": power, "indoor_c": self.indoor, "outdoor_c": outdoor,
+                "reward_comfort": -error, "reward_energy": -self.energy_price * power}
+        return self.observe(), reward, False, False, info
+
+
 @dataclass(frozen=True)
 class Family:
     """What bmrl needs to know about a task family."""
@@ -150,11 +251,22 @@ FAMILIES: dict[str, Family] = {
         "halfcheetah", "bmrl/HalfCheetahVel-v0", "target_velocity", 0.0, 1.5, 29, 200,
         (0.475, 1.075, 1.475),
     ),
+    # Test buildings near both ends and the middle, a quarter of the way between two of the 8 train
+    # ones (0.1 + k * 0.3 / 7), so they are neither train tasks nor the sweep's midpoints.
+    "thermostat": Family(
+        "thermostat", "bmrl/Thermostat-v0", "heat_loss", 0.1, 0.4, 8, 96, (0.11, 0.26, 0.39)
+    ),
+    # 16 train scales 0.1 apart; the test scales lie a quarter of the way between two of them, so
+    # they are neither train tasks nor the sweep's midpoints.
+    "halfcheetah-mass": Family(
+        "halfcheetah-mass", "bmrl/HalfCheetahMass-v0", "mass_scale", 0.5, 2.0, 16, 200, (0.675, 1.275, 1.875)
+    ),
 }
 
 # Explicit "envs:" entry points: an unrelated PyPI package is also called `envs`, and gymnasium
 # must build these classes from this very file.
-for _family, _entry_point in zip(FAMILIES.values(), ["PointGoal", "HopperVel", "HalfCheetahVel"]):
+for _family, _entry_point in zip(FAMILIES.values(), ["PointGoal", "HopperVel", "HalfCheetahVel", "Thermostat",
+                                                       "HalfCheetahMass"]):
     if _family.env_id not in gym.registry:
         gym.register(
             _family.env_id,

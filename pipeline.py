@@ -77,6 +77,8 @@ PAPER_TIME = {
                         q_layers=8, q_width=512, generator_layers=7, generator_width=750,
                         perturbation_layers=7, perturbation_width=400, batch_per_task=2),
 }
+# The mass family is the same robot: the paper's halfcheetah sizes.
+PAPER_TIME["halfcheetah-mass"] = PAPER_TIME["halfcheetah"]
 # Departures from the paper's toy distillation (lr 3e-4, constant), measured in BENCHMARKS.md: a
 # higher, cosine-annealed learning rate fits Q_S to the precision random shooting needs, and a
 # tenth of the samples with an empty context teach Q_S the zero embedding that opens each episode.
@@ -91,15 +93,34 @@ TOY_DISTILL = dict(lr=1e-3, cosine_decay=True, batch_per_task=128, empty_context
 # "Where the distillation loses"): Q_j differs between BCQ's candidate actions at a state by 0.1,
 # forty times less than Q_S's error at the data's actions, so Q_S learns those differences
 # directly (the ranking loss), and G_S needs 20k updates of 16 transitions per MDP at a cosine-
-# annealed 1e-3 to match its teachers (|G_S - G_j|² 0.26 -> 0.09). Its SAC and BCQ updates run in
-# bf16 where the hardware has bf16 matrix units (``--precision auto``): fp32 would not fit the 90
-# minutes. The oracle always gets the collect phase's budget.
-HALFCHEETAH_DISTILL = dict(ranking_loss=True, updates=20_000, batch_per_task=16, lr=1e-3, cosine_decay=True)
+# annealed 1e-3 to match its teachers (|G_S - G_j|² 0.26 -> 0.09). On all 29 MDPs the same G_S
+# (3x256) fit its teachers to only 0.26 and its candidates, even ranked by the teachers' own Q_j,
+# lost a quarter of their return (diagnosis 0.74), so G_S is 512 wide (0.21; diagnosis 0.86, tiMe as
+# tested 0.75 -> 0.88; BENCHMARKS.md, "halfcheetah-29 under the new default"). Its SAC and BCQ updates
+# run in bf16 where the hardware has bf16 matrix units (``--precision auto``): fp32 would not fit the
+# 90 minutes. The oracle always gets the collect phase's budget.
+HALFCHEETAH_DISTILL = dict(ranking_loss=True, updates=20_000, batch_per_task=16, lr=1e-3, cosine_decay=True,
+                           generator_width=512)
+# The thermostat (4 observations, 1 action, 96-step days) under 10 minutes on a 2-core CPU: SAC 64
+# wide, 8k env steps per building (83 days: its episodes are short and its optimum is almost a
+# function of the current observation), half an update per step; BCQ teachers 64 wide (VAE 64)
+# with 6k updates (BCQ, as on MuJoCo, rather than the toy's Batch SAC: it also gives the merged-BCQ
+# baseline); tiMe at 64-wide sizes, 8k updates at a cosine-annealed 1e-3 (what the toy and
+# halfcheetah needed to fit Q_S finely; BENCHMARKS.md).
+THERMOSTAT_DEFAULT = dict(
+    collect=dict(total_steps=8_000, learning_starts=1_000, hidden=64, update_ratio=0.5, batch_size=128,
+                 eval_every=1_000),
+    teacher=dict(hidden1=64, hidden2=64, vae_hidden=64, updates=6_000),
+    batch_sac=dict(hidden=64, batch_size=128), batch_sac_updates=6_000,
+    distill=dict(embedding_dim=8, encoder_layers=2, encoder_width=64, state_action_width=64, state_action_dim=16,
+                 model_width=16, q_width=64, generator_layers=2, generator_width=64, perturbation_layers=2,
+                 perturbation_width=64, batch_per_task=32, updates=8_000, lr=1e-3, cosine_decay=True),
+    episodes=5)
 PRESETS: dict[str, dict[str, dict]] = {
     "smoke": {
         "point": dict(
             collect=dict(total_steps=600, learning_starts=200, hidden=32, batch_size=64, eval_every=300),
-            teacher=dict(hidden=32, batch_size=64), teacher_updates=300,
+            teacher_kind="batch_sac", teacher=dict(hidden=32, batch_size=64), teacher_updates=300,
             batch_sac=dict(hidden=32, batch_size=64), batch_sac_updates=300,
             distill=dict(SMALL_TIME, updates=300), episodes=1),
         "hopper": dict(
@@ -108,11 +129,14 @@ PRESETS: dict[str, dict[str, dict]] = {
         "halfcheetah": dict(
             SMOKE_MUJOCO,
             collect=dict(total_steps=800, learning_starts=400, hidden=32, batch_size=64, eval_every=400)),
+        "thermostat": dict(
+            SMOKE_MUJOCO,
+            collect=dict(total_steps=480, learning_starts=192, hidden=32, batch_size=64, eval_every=240)),
     },
     "default": {
         "point": dict(
             collect=dict(total_steps=5_000, learning_starts=1_000, hidden=64, batch_size=128, eval_every=500),
-            teacher=dict(hidden=64, batch_size=128), teacher_updates=10_000,
+            teacher_kind="batch_sac", teacher=dict(hidden=64, batch_size=128), teacher_updates=10_000,
             batch_sac=dict(hidden=64, batch_size=128), batch_sac_updates=10_000,
             distill=dict(TOY_DISTILL, updates=40_000), episodes=5),
         "hopper": dict(
@@ -128,11 +152,13 @@ PRESETS: dict[str, dict[str, dict]] = {
             batch_sac=dict(hidden=128), batch_sac_updates=10_000,
             distill=dict(HALFCHEETAH_DISTILL, embedding_dim=64, encoder_layers=2, encoder_width=128, q_layers=3,
                          q_width=128), episodes=2, precision="bf16"),
+        "thermostat": THERMOSTAT_DEFAULT,
     },
     "paper": {
         "point": dict(
             collect=dict(total_steps=10_000, learning_starts=1_000, eval_every=1_000),
-            teacher=dict(), teacher_updates=10_000, batch_sac=dict(), batch_sac_updates=10_000,
+            teacher_kind="batch_sac", teacher=dict(), teacher_updates=10_000,
+            batch_sac=dict(), batch_sac_updates=10_000,
             distill=dict(TOY_DISTILL, updates=40_000), episodes=5),
         "hopper": dict(
             collect=dict(total_steps=1_000_000, learning_starts=1_000, eval_every=10_000),
@@ -142,8 +168,20 @@ PRESETS: dict[str, dict[str, dict]] = {
             collect=dict(total_steps=60_000, learning_starts=1_000, eval_every=2_000),
             teacher=dict(updates=50_000), batch_sac=dict(), batch_sac_updates=50_000,
             distill=dict(PAPER_TIME["halfcheetah"], updates=200_000), episodes=5),
+        # No paper budget exists for this family (the paper varies rewards only): the paper's
+        # appendix-B sizes (SAC and BCQ defaults, tiMe's hopper sizes for 4 observations and 1 action)
+        # with larger budgets than `default`: SAC's 20k steps per building are ~200 days.
+        "thermostat": dict(
+            collect=dict(total_steps=20_000, learning_starts=1_000, eval_every=1_000),
+            teacher=dict(updates=50_000), batch_sac=dict(), batch_sac_updates=50_000,
+            distill=dict(PAPER_TIME["hopper"], updates=200_000), episodes=5),
     },
 }
+# halfcheetah-mass is halfcheetah's robot with one reward for every MDP: it takes halfcheetah's
+# budgets and recipe at every preset, for the same reasons (the comments above). Its distillation
+# recipe (ranking loss, 20k updates) was chosen on the velocity family and is not re-tuned here.
+for _preset in PRESETS:
+    PRESETS[_preset]["halfcheetah-mass"] = PRESETS[_preset]["halfcheetah"]
 
 
 def phase_settings(preset: str, family: str, precision: str = "fp32") -> dict:
@@ -152,7 +190,8 @@ def phase_settings(preset: str, family: str, precision: str = "fp32") -> dict:
     float32: see ``tiMe.head``)."""
     p = PRESETS[preset][family]
     sac_config = replace(sac.SACConfig(), precision=precision)
-    if family == "point":  # the toy's phase 1 is Batch SAC per MDP (paper section 5.1)
+    # The toy's phase 1 is Batch SAC per MDP (paper section 5.1); every other family's is BCQ.
+    if p.get("teacher_kind", "bcq") == "batch_sac":
         teacher = {"kind": "batch_sac", "updates": p["teacher_updates"],
                    "sac": asdict(replace(sac_config, **p["teacher"]))}
     else:
@@ -885,10 +924,11 @@ def evaluate_tasks(run: Run, progress: Progress, tasks: list[float] | None = Non
     episodes = checked_episodes(episodes, config)
     seed = run.seed("evaluate")
     methods, batch_sac_agent = evaluation_methods(run, tasks, seed)
-    obs_dim = run.spaces()[0]
     # the files this merges into, read before anything is rolled out: a damaged one stops it here
     old = checked(report.load_results, run.path)
-    old_trajectories = checked(report.load_eval_arrays, run.path, "trajectories") if obs_dim == 2 else {}
+    # the toy's trajectories are positions on its plane, worth a picture
+    positions = config["family"] == "point"
+    old_trajectories = checked(report.load_eval_arrays, run.path, "trajectories") if positions else {}
     bar = progress.bar("evaluate", len(methods))
     records, trajectories = [], {}
     for method, (policy, method_tasks) in methods.items():
@@ -909,7 +949,7 @@ def evaluate_tasks(run: Run, progress: Progress, tasks: list[float] | None = Non
             if method == "batch_sac":
                 record["value_estimate"] = float(batch_sac_agent.value(result["trajectories"][i][:1])[0])
             records.append(record)
-            if obs_dim == 2:  # the toy's trajectories are positions, worth a picture
+            if positions:
                 trajectories[f"{method}/{task:.6g}"] = result["trajectories"][i]
         progress.advance(bar)
     run.folder("eval")

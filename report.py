@@ -298,11 +298,12 @@ def plot_oracle_curves(run: Path, out: Path) -> Path | None:
 
 
 def plot_velocity_sweep(run: Path, out: Path) -> Path | None:
-    """Achieved mean forward velocity against the target, over train, test and sweep tasks."""
-    records = [r for r in load_results(run) if "mean_velocity" in r]
-    if not records:
-        return None
+    """Achieved mean forward velocity against the target, over train, test and sweep tasks (families
+    whose task is a target velocity; halfcheetah-mass reports a velocity but has no target)."""
     config = json.loads((run / "config.json").read_text())
+    records = [r for r in load_results(run) if "mean_velocity" in r]
+    if not records or config["parameter"] != "target_velocity":
+        return None
     fig, ax = plt.subplots(figsize=(5.5, 5))
     low, high = min(config["train_tasks"]), max(config["train_tasks"])
     ax.plot([low, high], [low, high], color="grey", lw=1, label="target")
@@ -318,6 +319,56 @@ def plot_velocity_sweep(run: Path, out: Path) -> Path | None:
     ax.set_title("velocity sweep (unseen tasks between the ticks)")
     ax.legend(fontsize=8)
     return save(fig, out / "velocity_sweep.png")
+
+
+def plot_parameter_sweep(run: Path, out: Path) -> Path | None:
+    """The velocity sweep's analogue for families whose task is not a target velocity (the
+    thermostat's building, halfcheetah-mass's scale), across the whole interval (train, test and
+    sweep tasks): left, each method's return against the task parameter, the teachers' return
+    interpolated between train tasks as the reference line; right, the task parameter that tiMe
+    identified (the fidelity file's linear probe from embedding to task, fitted on buffer contexts,
+    applied to the embeddings tiMe acted on) against the true one. Where the task changes the
+    dynamics, the right panel is the encoder reading the MDP from (s, a, s') alone."""
+    config = json.loads((run / "config.json").read_text())
+    records = load_results(run)
+    if not records or config["parameter"] == "target_velocity":
+        return None
+    fig, (returns_ax, identified_ax) = plt.subplots(1, 2, figsize=(11, 4.2))
+    teachers = teacher_references(records)
+    if teachers:
+        tasks = sorted(teachers)
+        returns_ax.plot(tasks, [teachers[t] for t in tasks], color="grey", lw=1, label="teachers (interpolated)")
+    for method in METHOD_ORDER:
+        got = sorted((r for r in records if r["method"] == method and method != "teacher"), key=lambda r: r["task"])
+        if got:
+            returns_ax.plot([r["task"] for r in got], [r["return_mean"] for r in got], "o-" if len(got) > 3 else "o",
+                            ms=3.5, lw=1, color=f"C{METHOD_ORDER.index(method)}", label=method)
+    returns_ax.plot(config["train_tasks"], np.full(len(config["train_tasks"]), min(r["return_mean"] for r in records)),
+                    "|", color="k", ms=12, label="train tasks")
+    returns_ax.set_xlabel(config["parameter"])
+    returns_ax.set_ylabel("episode return")
+    returns_ax.set_title("return (unseen tasks between the ticks)")
+    returns_ax.legend(fontsize=7)
+    fidelity = load_json(run, "model/fidelity.json") or {}
+    logged = load_eval_arrays(run, "embeddings", ("tasks", "task_index", "embeddings"))
+    low, high = min(config["train_tasks"]), max(config["train_tasks"])
+    identified_ax.plot([low, high], [low, high], color="grey", lw=1, label="true")
+    if logged and "probe" in fidelity:
+        probe = fidelity["probe"]
+        identified = logged["embeddings"] @ np.asarray(probe["weights"]) + probe["bias"]
+        for seen, marker, label in ((True, "o", "train task"), (False, "s", "unseen task")):
+            index = [i for i, t in enumerate(logged["tasks"]) if (logged["task_index"] == i).any()
+                     and bool(np.isclose(t, config["train_tasks"]).any()) == seen]
+            if index:
+                identified_ax.errorbar(logged["tasks"][index],
+                                       [identified[logged["task_index"] == i].mean() for i in index],
+                                       yerr=[identified[logged["task_index"] == i].std() for i in index],
+                                       fmt=marker, ms=4, capsize=2, label=label, mfc=None if seen else "none")
+    identified_ax.set_xlabel(f"true {config['parameter']}")
+    identified_ax.set_ylabel(f"identified {config['parameter']}")
+    identified_ax.set_title("embedding's linear probe, mean ± std over steps")
+    identified_ax.legend(fontsize=7)
+    return save(fig, out / "parameter_sweep.png")
 
 
 def plot_embedding(run: Path, out: Path) -> Path | None:
@@ -375,8 +426,8 @@ def plot_distill_losses(run: Path, out: Path) -> Path | None:
 def make_plots(run: Path) -> list[Path]:
     out = run / "plots"
     out.mkdir(exist_ok=True)
-    drawn = [plot(run, out) for plot in (plot_returns, plot_oracle_curves, plot_velocity_sweep, plot_embedding,
-                                         plot_sac_curves, plot_trajectories, plot_batch_sac_value,
+    drawn = [plot(run, out) for plot in (plot_returns, plot_oracle_curves, plot_velocity_sweep, plot_parameter_sweep,
+                                         plot_embedding, plot_sac_curves, plot_trajectories, plot_batch_sac_value,
                                          plot_distill_losses)]
     return [p for p in drawn if p is not None]
 

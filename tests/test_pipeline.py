@@ -225,3 +225,31 @@ def test_diagnose_swaps_tiMe_s_parts_for_the_teachers(halfcheetah_smoke, tmp_pat
     (fresh / "phases.json").write_text(json.dumps({"collect": {"wall_s": 1}, "extract": {"wall_s": 1}}))
     assert_bad_input(invoke("diagnose", fresh), "run `bmrl distill")
     assert_bad_input(invoke("diagnose", out, "--episodes", "0"), "--episodes must be in [1, 1000]")
+
+
+# --------------------------------------------------------------------------- families whose dynamics vary
+
+
+@pytest.mark.parametrize("family, mdps, outside", [("thermostat", None, 0.5), ("halfcheetah-mass", 2, 2.5)])
+def test_dynamics_families_run_end_to_end_on_the_smoke_preset(tmp_path, family, mdps, outside):
+    out = tmp_path / family
+    result = invoke("run", family, *(["--mdps", mdps] if mdps else []), "--preset", "smoke", "--out", out)
+    assert result.exit_code == 0, result.output
+    config = json.loads((out / "config.json").read_text())
+    fam = pipeline.FAMILIES[family]
+    assert config["parameter"] == fam.parameter and config["mdps"] == (mdps or fam.default_mdps)
+    assert config["phases"]["extract"]["teacher"]["kind"] == "bcq"
+    records = json.loads((out / "eval" / "results.json").read_text())
+    assert {r["method"] for r in records} == {"tiMe", "teacher", "oracle", "batch_sac", "bcq_merged", "random"}
+    assert sorted(r["task"] for r in records if r["method"] == "oracle") == pytest.approx(fam.test_tasks)
+    # train, test and the midpoints between train tasks (with 2 MDPs of halfcheetah-mass, a test task)
+    tiMe_tasks = sorted(r["task"] for r in records if r["method"] == "tiMe")
+    assert tiMe_tasks == pytest.approx(sorted({*config["train_tasks"], *fam.test_tasks, *pipeline.sweep_tasks(config)}))
+    # the thermostat reports no velocity; halfcheetah-mass does, but has no target to sweep it against
+    assert all(("mean_velocity" in r) == (family == "halfcheetah-mass") for r in records)
+    plots = {p.stem for p in (out / "plots").glob("*.png")}
+    assert {"parameter_sweep", "embedding", "returns", "oracle_curves"} <= plots and "velocity_sweep" not in plots
+    embeddings = np.load(out / "eval" / "embeddings.npz")
+    assert len(embeddings["tasks"]) == len({r["task"] for r in records if r["method"] == "tiMe"})
+    assert_bad_input(invoke("evaluate", out, "--task", outside), f"outside {family}'s interval")
+    assert_bad_input(invoke("evaluate", out, "--task", "nan"), f"outside {family}'s interval")
