@@ -347,8 +347,8 @@ def refuse_diverged(name: str, network: torch.nn.Module) -> None:
     state = network.state_dict()
     bad = [key for key, t in state.items() if t.is_floating_point() and not torch.isfinite(t).all()]
     if bad:
-        raise BadInput(f"the {name} diverged: {len(bad)} of {len(state)} tensors hold NaN or inf ({bad[0]}, ...); "
-                       "nothing was saved. Check the batches for values far out of range")
+        raise BadInput(f"the {name} diverged: {len(bad)} of {len(state)} tensors hold NaN or inf ({bad[0]}, ...), "
+                       "so it is neither saved nor used. Check the batches for values far out of range")
 
 
 def refuse_diverged_losses(description: str, step: int, info: dict) -> None:
