@@ -101,9 +101,10 @@ def results_table(run: pipeline.Run) -> Table:
 
 
 def print_tables(run: pipeline.Run) -> None:
-    """The results table, then what the distillation kept of its teachers and the diagnosis, where
-    the run has them."""
-    console.print(results_table(run))
+    """The results table (none for a run with no env), then what the distillation kept of its teachers
+    and the diagnosis, where the run has them."""
+    if not run.offline:
+        console.print(results_table(run))
     for make in (report.fidelity_table, report.diagnosis_table):
         table = pipeline.checked(make, run.path)
         if table is not None:
@@ -112,7 +113,7 @@ def print_tables(run: pipeline.Run) -> None:
 
 # --------------------------------------------------------------------------- options, declared once
 
-FAMILY = "task family: point, hopper or halfcheetah"
+FAMILY = "task family: point, hopper, halfcheetah, thermostat or halfcheetah-mass (or none, with --env-id)"
 MDPS = typer.Option(None, "--mdps", help="number of train MDPs (default: the family's)")
 PRESET = typer.Option("default", help="budget preset: smoke, default or paper")
 SEED = typer.Option(0, help="random seed of every phase")
@@ -126,11 +127,33 @@ CHECKPOINT_EVERY = typer.Option(pipeline.CHECKPOINT_EVERY_S, "--checkpoint-every
                                 "about this much, and the same command goes on from the last one")
 OUT = typer.Option(None, help="run folder (default: runs/<family>-n<N>-s<seed>-<time>); an unfinished run "
                    "there is resumed")
+ENV_ID = typer.Option(None, "--env-id", help="instead of a family, any gymnasium env whose MDPs differ in one "
+                      "keyword: a registered id, or module:Id whose module registers Id when imported")
+TASK_KWARG = typer.Option(None, "--task-kwarg", help="with --env-id: the env's constructor keyword the MDPs differ in")
+TASKS = typer.Option(None, "--tasks", help="with --env-id: the keyword's train values, comma-separated (8,9.5,11)")
+TEST_TASKS = typer.Option(None, "--test-tasks", help="with --env-id: unseen test values, comma-separated (default: "
+                          "a quarter of the way between train tasks near both ends and the middle)")
 
 
-def start_run(family: str, mdps: int | None, preset: str, seed: int, device: str, out: Path | None,
+def start_run(family: str | None, env_id: str | None, task_kwarg: str | None, tasks: str | None,
+              test_tasks: str | None, mdps: int | None, preset: str, seed: int, device: str, out: Path | None,
               precision: str) -> pipeline.Run:
-    run = pipeline.Run.prepare(family, mdps, preset, seed, device, out, precision)
+    """A run of a built-in family, or of the family from ``--env-id``; with neither, the run that
+    ``out`` holds, on its own settings, or else a new run of ``point``."""
+    if env_id is None:
+        if task_kwarg is not None or tasks is not None or test_tasks is not None:
+            raise pipeline.BadInput("--task-kwarg, --tasks and --test-tasks go with --env-id")
+        if family is None and out is not None and (out / "config.json").is_file():
+            run = pipeline.Run.open(out, device)
+        else:
+            run = pipeline.Run.prepare(family or "point", mdps, preset, seed, device, out, precision)
+    else:
+        if family is not None:
+            raise pipeline.BadInput(f"give a family ({family}) or --env-id, not both")
+        train = None if tasks is None else pipeline.parse_tasks(tasks, "--tasks")
+        test = None if test_tasks is None else pipeline.parse_tasks(test_tasks, "--test-tasks")
+        fam = pipeline.env_family(env_id, task_kwarg, train, test)
+        run = pipeline.Run.prepare(fam, mdps, preset, seed, device, out, precision, train_tasks=train)
     announce(run)
     return run
 
@@ -152,12 +175,15 @@ def families() -> None:
 
 
 @app.command()
-def collect(family: str = typer.Argument(..., help=FAMILY), mdps: int = MDPS, preset: str = PRESET,
+def collect(family: str = typer.Argument(None, help=FAMILY), mdps: int = MDPS, preset: str = PRESET,
             seed: int = SEED, device: str = DEVICE, precision: str = PRECISION, out: Path = OUT,
-            checkpoint_every: float = CHECKPOINT_EVERY) -> None:
+            checkpoint_every: float = CHECKPOINT_EVERY, env_id: str = ENV_ID, task_kwarg: str = TASK_KWARG,
+            tasks: str = TASKS, test_tasks: str = TEST_TASKS) -> None:
     """Phase 0: train SAC online on each train MDP and keep its replay buffer as the data."""
     with one_line_errors():
-        run = start_run(family, mdps, preset, seed, device, out, precision)
+        if family is None and env_id is None:
+            raise pipeline.BadInput("name a family (bmrl families lists them) or give --env-id")
+        run = start_run(family, env_id, task_kwarg, tasks, test_tasks, mdps, preset, seed, device, out, precision)
         run.checkpoint_every_s = checkpoint_every
         with RichProgress() as progress:
             pipeline.collect(run, progress)
@@ -209,7 +235,7 @@ def evaluate(
                 pipeline.evaluate_tasks(folder, progress, task, episodes)
             else:
                 pipeline.evaluate(folder, progress, again=True, episodes=episodes)
-        console.print(results_table(folder))
+        print_tables(folder)
 
 
 @app.command()
@@ -255,14 +281,16 @@ def report_command(runs: list[Path] = typer.Argument(..., help="run folder(s) wi
 
 @app.command()
 def run(
-    family: str = typer.Argument("point", help=FAMILY), mdps: int = MDPS, preset: str = PRESET, seed: int = SEED,
-    device: str = DEVICE, precision: str = PRECISION, out: Path = OUT, checkpoint_every: float = CHECKPOINT_EVERY,
+    family: str = typer.Argument(None, help=FAMILY + "; default point"), mdps: int = MDPS, preset: str = PRESET,
+    seed: int = SEED, device: str = DEVICE, precision: str = PRECISION, out: Path = OUT,
+    checkpoint_every: float = CHECKPOINT_EVERY,
     oracle: bool = typer.Option(True, help="train the oracle (SAC from scratch on each test task) that "
                                 "normalized scores are measured against"),
+    env_id: str = ENV_ID, task_kwarg: str = TASK_KWARG, tasks: str = TASKS, test_tasks: str = TEST_TASKS,
 ) -> None:
     """The whole pipeline: collect -> extract -> distill -> oracle -> evaluate -> diagnose -> report."""
     with one_line_errors():
-        folder = start_run(family, mdps, preset, seed, device, out, precision)
+        folder = start_run(family, env_id, task_kwarg, tasks, test_tasks, mdps, preset, seed, device, out, precision)
         folder.checkpoint_every_s = checkpoint_every
         with RichProgress() as progress:
             for phase in pipeline.PHASES:
@@ -284,16 +312,22 @@ def import_data(
     preset: str = PRESET, seed: int = SEED, device: str = DEVICE, precision: str = PRECISION,
     root: Path = typer.Option(None, "--root", help="Minari root for dataset ids (default: MINARI_DATASETS_PATH, "
                               "else ~/.minari/datasets)"),
+    env_id: str = typer.Option(None, "--env-id", help="Minari datasets: the env to evaluate in, instead of the one "
+                               "their env spec names (a registered id, or module:Id)"),
+    task_kwarg: str = typer.Option(None, "--task-kwarg", help="Minari datasets of an env that is no bmrl family's: "
+                                   "the keyword of their env spec that the MDPs differ in"),
+    no_env: bool = typer.Option(False, "--no-env", help="Minari datasets with no env to roll out in: train on them "
+                                "and measure offline (fidelity to the teachers, embedding probe)"),
 ) -> None:
     """Phase 0 from existing data: a run folder whose batches are imported, not collected."""
     with one_line_errors():
         with RichProgress() as progress:
-            folder = data.import_run(sources, out, preset, seed, device, precision, root, progress)
+            folder = data.import_run(sources, out, preset, seed, device, precision, root, progress, env_id,
+                                     task_kwarg, no_env)
         announce(folder)
     config = folder.config
     tasks = ", ".join(f"{t:.4g}" for t in config["train_tasks"])
     console.print(f"imported {config['mdps']} MDPs of {config['family']} (tasks {tasks}); go on with: bmrl run "
-                  f"{config['family']} --mdps {config['mdps']} --preset {config['preset']} --seed {config['seed']} "
                   f"--out {escape(str(out))}")
 
 

@@ -60,21 +60,25 @@ def sha256(path: Path) -> str:
 
 
 @functools.cache
-def family_spaces(family: str) -> tuple[gym.spaces.Space, gym.spaces.Space]:
+def family_spaces(family: envs.Family, task: float) -> tuple[gym.spaces.Space, gym.spaces.Space]:
     """The observation and action spaces of a family's env, which imported data must have."""
-    env = gym.make(envs.FAMILIES[family].env_id)
+    env = family.make(task)
     env.close()
     return env.observation_space, env.action_space
 
 
 @dataclass
 class Mdp:
-    """One MDP's data as read from a source: its family, task value and batch (``sac.BUFFER_KEYS``)."""
+    """One MDP's data as read from a source: its env, task keyword, task value and batch
+    (``sac.BUFFER_KEYS``). ``family`` is a built-in family's name, else the env id of any gymnasium
+    env, or None for data with no env to roll out in (then ``action_bound`` is its actions' bound)."""
 
     name: str  # where it came from, for messages and the buffer's .json
-    family: str
+    family: str | None
+    parameter: str
     task: float
     batch: dict[str, np.ndarray]
+    action_bound: float | None = None
 
 
 # --------------------------------------------------------------------------- bmrl's own buffer files
@@ -83,21 +87,25 @@ class Mdp:
 def read_buffer_folder(folder: Path) -> tuple[list[Mdp], dict]:
     """A folder of ``task_XX.npz`` files (a run's ``buffers/``, or a user's own in that format) with a
     tasks.json: ``{"family": "point", "parameter": "goal_angle", "files": {"task_00.npz": 0.0, ...}}``.
-    The MDPs come in the order tasks.json lists them."""
+    Instead of a family, ``"env_id"`` names any gymnasium env, or ``"action_bound"`` (the actions lie
+    in [-b, b]) says the data has no env. The MDPs come in the order tasks.json lists them."""
     try:
         spec = json.loads((folder / TASKS_FILE).read_text())
     except (OSError, json.JSONDecodeError) as e:
         raise BadInput(f"{folder / TASKS_FILE}: not readable JSON ({e})") from None
-    if not isinstance(spec, dict) or not {"family", "parameter", "files"} <= set(spec) \
+    if not isinstance(spec, dict) or not {"parameter", "files"} <= set(spec) \
+            or len({"family", "env_id", "action_bound"} & set(spec)) != 1 \
             or not isinstance(spec["files"], dict) or not spec["files"]:
-        raise BadInput(f'{folder / TASKS_FILE} must hold {{"family": ..., "parameter": ..., '
-                       '"files": {"task_00.npz": task value, ...}}')
-    family = spec["family"]
-    if family not in envs.FAMILIES:
+        raise BadInput(f'{folder / TASKS_FILE} must hold {{"family": ... (or "env_id": ..., or "action_bound": ...), '
+                       '"parameter": ..., "files": {"task_00.npz": task value, ...}}')
+    family, bound = spec.get("family", spec.get("env_id")), spec.get("action_bound")
+    if "family" in spec and family not in envs.FAMILIES:
         raise BadInput(f"{folder / TASKS_FILE}: unknown family {family!r}; choose one of {', '.join(envs.FAMILIES)}")
-    if spec["parameter"] != envs.FAMILIES[family].parameter:
+    if "family" in spec and spec["parameter"] != envs.FAMILIES[family].parameter:
         raise BadInput(f"{folder / TASKS_FILE}: {family}'s task keyword is {envs.FAMILIES[family].parameter!r}, "
                        f"not {spec['parameter']!r}")
+    if "action_bound" in spec and not (isinstance(bound, (int, float)) and np.isfinite(bound) and bound > 0):
+        raise BadInput(f"{folder / TASKS_FILE}: action_bound must be a positive number, got {bound!r}")
     mdps, checksums = [], {TASKS_FILE: sha256(folder / TASKS_FILE)}
     for file, task in spec["files"].items():
         path = folder / file
@@ -105,7 +113,8 @@ def read_buffer_folder(folder: Path) -> tuple[list[Mdp], dict]:
             raise BadInput(f"{folder / TASKS_FILE} names {file!r}, which is not a file in {folder}")
         if not isinstance(task, (int, float)) or isinstance(task, bool):
             raise BadInput(f"{folder / TASKS_FILE}: the task value of {file} must be a number, got {task!r}")
-        mdps.append(Mdp(str(path), family, float(task), pipeline.checked(sac.load_batch, path)))
+        mdps.append(Mdp(str(path), family, spec["parameter"], float(task), pipeline.checked(sac.load_batch, path),
+                        None if bound is None else float(bound)))
         checksums[file] = sha256(path)
     return mdps, {"path": str(folder.resolve()), "format": "bmrl buffer files", "sha256": checksums}
 
@@ -173,10 +182,12 @@ def transitions(dataset, source: str, spaces: tuple[gym.spaces.Box, gym.spaces.B
     return {key: np.concatenate(value) for key, value in parts.items()}
 
 
-def read_minari(source: str, root: Path | None, first) -> tuple[Mdp, dict, tuple]:
-    """One Minari dataset as one MDP: the family is the bmrl family whose env id the dataset's env spec
-    names, the task value that spec's keyword. ``first`` is the first dataset's family and (observation,
-    action) spaces, which every other of that family must equal; it returns this one's."""
+def read_minari(source: str, root: Path | None, first, env_id: str | None, task_kwarg: str | None,
+                no_env: bool) -> tuple[Mdp, dict, tuple]:
+    """One Minari dataset as one MDP: its env is the bmrl family whose env id the dataset's env spec
+    names, else that env (``env_id`` instead, where given), else none (``no_env``); the task value is
+    that spec's keyword, the family's own or ``task_kwarg``. ``first`` is the first dataset's env and
+    (observation, action) spaces, which every other of that env must equal; it returns this one's."""
     folder = minari_folder(source, root)
     minari = minari_module()
     try:
@@ -186,83 +197,128 @@ def read_minari(source: str, root: Path | None, first) -> tuple[Mdp, dict, tuple
         raise BadInput(f"{source}: not a readable Minari dataset ({reason})") from None
     spec = dataset.env_spec
     if spec is None:
-        raise BadInput(f"{source}: the dataset has no env spec, so neither its family nor its task value is known")
+        raise BadInput(f"{source}: the dataset has no env spec, so its task value is not known")
     family = next((f.name for f in envs.FAMILIES.values() if f.env_id == spec.id), None)
-    if family is None:
-        raise BadInput(f"{source}: its env {spec.id} is not a bmrl family's "
-                       f"({', '.join(f.env_id for f in envs.FAMILIES.values())})")
-    parameter = envs.FAMILIES[family].parameter
+    if family is not None and env_id is None and not no_env:
+        parameter = envs.FAMILIES[family].parameter
+    elif task_kwarg is None:
+        raise BadInput(f"{source}: its env {spec.id} is no bmrl family's "
+                       f"({', '.join(f.env_id for f in envs.FAMILIES.values())}): give --task-kwarg, the keyword "
+                       "of its env spec that the MDPs differ in")
+    else:
+        family, parameter = None if no_env else (env_id or spec.id), task_kwarg
     try:
         task = float(spec.kwargs[parameter])
     except (KeyError, TypeError, ValueError):
         raise BadInput(f"{source}: its env spec's kwargs hold no number {parameter!r} (the task value)") from None
     spaces = (dataset.observation_space, dataset.action_space)
-    if first is not None and first[0] == family and spaces != first[1]:  # another family: check() says so
+    if first is not None and first[0] == family and spaces != first[1]:  # another env: check() says so
         raise BadInput(f"{source}: its spaces {spaces[0]}, {spaces[1]} differ from the first dataset's "
                        f"{first[1][0]}, {first[1][1]}")
-    wanted = family_spaces(family)
-    if not all(same_box(space, want) for space, want in zip(spaces, wanted)):
-        raise BadInput(f"{source}: its spaces {spaces[0]}, {spaces[1]} are not {spec.id}'s {wanted[0]}, {wanted[1]}")
+    if family in envs.FAMILIES:
+        wanted = family_spaces(envs.FAMILIES[family], task)
+        if not all(same_box(space, want) for space, want in zip(spaces, wanted)):
+            raise BadInput(f"{source}: its spaces {spaces[0]}, {spaces[1]} are not {spec.id}'s {wanted[0]}, "
+                           f"{wanted[1]}")
+    elif not all(isinstance(space, gym.spaces.Box) and len(space.shape) == 1 for space in spaces):
+        raise BadInput(f"{source}: bmrl needs flat Box spaces, not {spaces[0]}, {spaces[1]}")
     try:
-        batch = transitions(dataset, source, wanted)
+        batch = transitions(dataset, source, spaces)
     except (OSError, KeyError) as e:  # a damaged data file
         raise BadInput(f"{source}: not a readable Minari dataset ({e})") from None
     checksums = {str(p.relative_to(folder)): sha256(p) for p in sorted(folder.rglob("*")) if p.is_file()}
-    return (Mdp(source, family, task, batch),
+    bound = float(spaces[1].high[0]) if (spaces[1].high == spaces[1].high[0]).all() \
+        and (spaces[1].low == -spaces[1].high[0]).all() else None
+    return (Mdp(source, family, parameter, task, batch, bound),
             {"path": str(folder.resolve()), "format": "minari", "id": dataset.id, "sha256": checksums}, spaces)
 
 
 # --------------------------------------------------------------------------- import
 
 
-def check(mdps: list[Mdp]) -> str:
-    """What every run needs of its MDPs, whatever the source: one family, distinct task values inside
-    its interval, batches of at least 2 finite transitions with the env's dimensions. Returns the family."""
-    families = sorted({m.family for m in mdps})
-    if len(families) > 1:
-        raise BadInput(f"the sources mix families ({', '.join(families)}); a run holds one")
-    fam = envs.FAMILIES[families[0]]
-    obs_space, act_space = family_spaces(fam.name)
+def offline_family(mdps: list[Mdp]) -> tuple[envs.Family, dict]:
+    """The family of data with no env to roll out in, and the spaces its config must record."""
+    bounds = {m.action_bound for m in mdps}
+    if None in bounds or len(bounds) > 1:
+        raise BadInput("data with no env needs one action bound b, its actions in [-b, b] in every MDP; got "
+                       + ", ".join(f"{m.name}: {m.action_bound}" for m in mdps[:3]))
+    bound = bounds.pop()
+    beyond = next((m for m in mdps if np.abs(m.batch["actions"]).max() > bound * (1 + 1e-5)), None)
+    if beyond is not None:
+        raise BadInput(f"{beyond.name}: actions beyond the bound {bound:g} given for the data")
+    tasks = [m.task for m in mdps]
+    family = envs.Family("offline", None, mdps[0].parameter, min(tasks), max(tasks), len(mdps), 0, ())
+    spaces = {"obs_dim": mdps[0].batch["obs"].shape[1], "act_dim": mdps[0].batch["actions"].shape[1],
+              "action_bound": bound}
+    return family, {"spaces": spaces}
+
+
+def check(mdps: list[Mdp]) -> tuple[str | envs.Family, dict]:
+    """What every run needs of its MDPs, whatever the source: one env, distinct task values inside
+    its family's interval, batches of at least 2 finite transitions with the env's dimensions. Returns
+    the family (a built-in one's name) and what the run's config must add for it."""
+    envs_named = sorted({str(m.family) for m in mdps})
+    if len(envs_named) > 1:
+        raise BadInput(f"the sources mix families ({', '.join(envs_named)}); a run holds one")
+    if len({m.parameter for m in mdps}) > 1:
+        raise BadInput(f"the sources differ in their task keyword ({', '.join(sorted({m.parameter for m in mdps}))})")
+    first, tasks = mdps[0], [m.task for m in mdps]
     for k, m in enumerate(mdps):
-        if not fam.contains(m.task):
-            raise BadInput(f"{m.name}: task {m.task:g} is outside {fam.name}'s interval [{fam.low:g}, {fam.high:g}]")
         twin = next((o for o in mdps[:k] if np.isclose(o.task, m.task)), None)
         if twin is not None:
             raise BadInput(f"{m.name} and {twin.name} hold the same task {m.task:g}; each MDP needs its own")
+    extra = {}
+    if first.family in envs.FAMILIES:
+        fam = envs.FAMILIES[first.family]
+    elif first.family is not None:
+        fam = pipeline.env_family(first.family, first.parameter, tasks, None)
+    else:
+        fam, extra = offline_family(mdps)
+    obs_dim, act_dim = (first.batch["obs"].shape[1], first.batch["actions"].shape[1]) if fam.env_id is None else \
+        (space.shape[0] for space in family_spaces(fam, tasks[0]))
+    for m in mdps:
+        if not fam.contains(m.task):
+            raise BadInput(f"{m.name}: task {m.task:g} is outside {fam.name}'s interval [{fam.low:g}, {fam.high:g}]")
         n = len(m.batch["rewards"])
         if n < 2:
             raise BadInput(f"{m.name}: {n} transitions; a batch needs at least 2 (one to learn from, one as context)")
-        for key, dim in (("obs", obs_space.shape[0]), ("next_obs", obs_space.shape[0]),
-                         ("actions", act_space.shape[0])):
+        for key, dim in (("obs", obs_dim), ("next_obs", obs_dim), ("actions", act_dim)):
             if m.batch[key].shape != (n, dim):
-                raise BadInput(f"{m.name}: {key} has shape {m.batch[key].shape}, but {fam.env_id} needs ({n}, {dim})")
+                raise BadInput(f"{m.name}: {key} has shape {m.batch[key].shape}, but {fam.name} needs ({n}, {dim})")
         bad = [key for key, value in m.batch.items() if not np.isfinite(value).all()]
         if bad:
             raise BadInput(f"{m.name}: NaN or inf in {', '.join(bad)}")
-    return fam.name
+    return (fam.name if fam.name in envs.FAMILIES else fam), extra
 
 
 def import_run(sources: list[str], out: Path, preset: str, seed: int, device: str, precision: str,
-               root: Path | None, progress: pipeline.Progress) -> pipeline.Run:
+               root: Path | None, progress: pipeline.Progress, env_id: str | None = None,
+               task_kwarg: str | None = None, no_env: bool = False) -> pipeline.Run:
     """A new run folder at ``out`` whose collect phase is the imported data: each source is a folder with
-    a tasks.json (bmrl buffer files, any number of MDPs) or a Minari dataset (one MDP)."""
+    a tasks.json (bmrl buffer files, any number of MDPs) or a Minari dataset (one MDP). ``env_id``,
+    ``task_kwarg`` and ``no_env`` say what Minari datasets of an env that is no bmrl family's are."""
     start = time.perf_counter()
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise BadInput(f"--out {out} already holds files; import into a new folder")
+    if env_id is not None and no_env:
+        raise BadInput("give --env-id (the env to evaluate in) or --no-env (there is none), not both")
     mdps, provenance, first = [], [], None
     for source in sources:
         if (Path(source) / TASKS_FILE).is_file():
+            if env_id is not None or task_kwarg is not None or no_env:
+                raise BadInput(f"{source}: a folder of buffer files names its env and task keyword in its "
+                               f"{TASKS_FILE}, not by --env-id, --task-kwarg or --no-env")
             read, origin = read_buffer_folder(Path(source))
             mdps += read
         else:
-            mdp, origin, spaces = read_minari(source, root, first)
+            mdp, origin, spaces = read_minari(source, root, first, env_id, task_kwarg, no_env)
             mdps.append(mdp)
             first = first or (mdp.family, spaces)
         provenance.append(origin)
-    family = check(mdps)
+    family, extra = check(mdps)
     # Nothing is written before here: a refused import leaves --out as it was.
     run = pipeline.Run.prepare(family, len(mdps), preset, seed, device, out, precision,
-                               train_tasks=[m.task for m in mdps], extra={"imported": {
+                               train_tasks=[m.task for m in mdps], extra={**extra, "imported": {
                                    "sources": provenance, "time": datetime.now().isoformat(timespec="seconds")}})
     bar = progress.bar("import: buffers", len(mdps))
     for k, m in enumerate(mdps):
@@ -329,8 +385,10 @@ def export_minari(run_path: Path, root: Path | None, progress: pipeline.Progress
 
     run = pipeline.Run.open(run_path, "cpu")
     config, batches = run.config, run.buffers()
-    fam = envs.FAMILIES[config["family"]]
-    namespace = f"bmrl/{fam.name}"
+    fam = pipeline.family_of(config)
+    if fam.env_id is None:
+        raise BadInput(f"{run_path}: its data came with no env, and a Minari dataset holds its env's spec")
+    namespace = f"bmrl/{pipeline.file_name(fam.name)}"
     ids = [f"{namespace}/task_{k:02d}-v0" for k in range(len(batches))]
     # absolute: Minari builds some of its paths twice over from a relative root
     root = (Path(root) if root is not None else get_dataset_path()).resolve()

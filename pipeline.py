@@ -182,13 +182,24 @@ PRESETS: dict[str, dict[str, dict]] = {
 # recipe (ranking loss, 20k updates) was chosen on the velocity family and is not re-tuned here.
 for _preset in PRESETS:
     PRESETS[_preset]["halfcheetah-mass"] = PRESETS[_preset]["halfcheetah"]
+# A family from any gymnasium env (``bmrl run --env-id``) gets budgets nobody measured on that env:
+# the thermostat's, the smallest measured ones that learn a control task (64-wide networks, 8k env
+# steps per MDP; 10 minutes for 8 MDPs of 96-step episodes on a 2-core CPU), and at `paper` the
+# paper's appendix-B sizes. A user tunes them in the run's config.json.
+ANY_ENV = "any gymnasium env"
+for _preset in PRESETS:
+    PRESETS[_preset][ANY_ENV] = PRESETS[_preset]["thermostat"]
+
+
+def preset_row(preset: str, family: str) -> dict:
+    return PRESETS[preset][family if family in FAMILIES else ANY_ENV]
 
 
 def phase_settings(preset: str, family: str, precision: str = "fp32") -> dict:
     """Every setting of every phase, as stored in a run's config.json. ``precision`` applies to the
     SAC and BCQ updates (collect, extract, oracle) and to tiMe's heads (their output layers stay
     float32: see ``tiMe.head``)."""
-    p = PRESETS[preset][family]
+    p = preset_row(preset, family)
     sac_config = replace(sac.SACConfig(), precision=precision)
     # The toy's phase 1 is Batch SAC per MDP (paper section 5.1); every other family's is BCQ.
     if p.get("teacher_kind", "bcq") == "batch_sac":
@@ -301,7 +312,7 @@ def resolve_precision(precision: str, preset: str, family: str, device: str) -> 
     """``auto``: the preset's precision (bf16 only where a preset says it was measured to keep the
     scores and is needed for the time budget) if the hardware has bf16 units, else fp32."""
     if precision == "auto":
-        wanted = PRESETS[preset][family].get("precision", "fp32")
+        wanted = preset_row(preset, family).get("precision", "fp32")
         return "bf16" if wanted == "bf16" and bf16_matrix_units(device) else "fp32"
     if precision not in sac.PRECISIONS:
         raise BadInput(f"unknown precision {precision!r}; choose auto or one of {', '.join(sac.PRECISIONS)}")
@@ -316,6 +327,94 @@ def resolve_device(device: str) -> str:
     if device not in ("cpu", "cuda"):
         raise BadInput(f"unknown device {device!r}; choose auto, cpu or cuda")
     return device
+
+
+# --------------------------------------------------------------------------- families from any env
+
+
+def parse_tasks(text: str, option: str) -> list[float]:
+    """Task values as given on the command line, comma- or space-separated: ``--tasks 8,9.5,11``."""
+    values = [v for v in text.replace(",", " ").split()]
+    try:
+        tasks = [float(v) for v in values]
+    except ValueError:
+        raise BadInput(f"{option} takes numbers separated by commas, got {text!r}") from None
+    if not tasks or not np.isfinite(tasks).all():
+        raise BadInput(f"{option} takes finite numbers separated by commas, got {text!r}")
+    return tasks
+
+
+def quarter_points(train: list[float]) -> tuple[float, ...]:
+    """Unseen tasks near both ends and the middle of the train tasks, a quarter of the way from one
+    train task to the next: neither train tasks nor the sweep's midpoints."""
+    train = sorted(train)
+    if len(train) == 1:
+        return (train[0],)
+    gaps = sorted({0, (len(train) - 1) // 2, len(train) - 2})
+    return tuple(train[i] + (train[i + 1] - train[i]) / 4 for i in gaps)
+
+
+def env_family(env_id: str, parameter: str | None, train: list[float] | None,
+               test: list[float] | None) -> envs.Family:
+    """A family from any gymnasium env whose MDPs differ in one constructor keyword ``parameter``:
+    ``env_id`` is a registered id, or ``module:Id`` whose module registers ``Id`` when imported
+    (gymnasium's rule). The env is built at every task value now, so that a bad spec fails in one line
+    here rather than inside a phase, and must have what bmrl's networks assume: flat Box spaces, the
+    same at every task, actions in [-b, b] with one bound b, and a time limit."""
+    if parameter is None or not train:
+        raise BadInput("--env-id needs --task-kwarg NAME (the keyword the MDPs differ in) and --tasks V1,V2,... "
+                       "(its train values)")
+    test = list(quarter_points(train)) if not test else test
+    if len(train) > MAX_MDPS or len(test) > MAX_TASKS:
+        raise BadInput(f"at most {MAX_MDPS} train tasks and {MAX_TASKS} test tasks, got {len(train)} and {len(test)}")
+    twins = [t for i, t in enumerate(train) if any(np.isclose(t, u) for u in train[:i])]
+    if twins:
+        raise BadInput(f"--tasks gives {twins[0]:g} twice; each MDP needs its own value")
+    spaces, length = None, None
+    for task in sorted(set(train) | set(test)):
+        try:
+            env = gym.make(env_id, **{parameter: task})
+        except Exception as e:  # noqa: BLE001 (anything a user's env raises is this spec's fault)
+            reason = str(e).splitlines()[0] if str(e) else type(e).__name__
+            raise BadInput(f"--env-id {env_id} with {parameter}={task:g} cannot be made: {reason}") from None
+        env.close()
+        here = (env.observation_space, env.action_space)
+        if spaces is None:
+            spaces, length = here, env.spec.max_episode_steps if env.spec is not None else None
+        elif here != spaces:
+            raise BadInput(f"--env-id {env_id}: its spaces at {parameter}={task:g} ({here[0]}, {here[1]}) differ from "
+                           f"those at {parameter}={min(train + test):g} ({spaces[0]}, {spaces[1]})")
+    obs_space, act_space = spaces
+    if not all(isinstance(s, gym.spaces.Box) and len(s.shape) == 1 for s in spaces):
+        raise BadInput(f"--env-id {env_id}: bmrl needs flat Box observation and action spaces, got {obs_space} and "
+                       f"{act_space} (gymnasium.wrappers.FlattenObservation flattens observations)")
+    bound = act_space.high[0]
+    if not (np.isfinite(bound) and bound > 0 and (act_space.high == bound).all() and (act_space.low == -bound).all()):
+        raise BadInput(f"--env-id {env_id}: bmrl needs actions in [-b, b] with one bound b for every dimension, got "
+                       f"{act_space} (gymnasium.wrappers.RescaleAction rescales them to [-1, 1])")
+    if length is None:
+        raise BadInput(f"--env-id {env_id} has no time limit, so an evaluation episode might never end: register it "
+                       "with max_episode_steps")
+    every = train + test
+    return envs.Family(env_id, env_id, parameter, min(every), max(every), len(train), int(length), tuple(test))
+
+
+def file_name(family: str) -> str:
+    """A family's name as part of a file or dataset name: an env id may hold ``/`` and ``:``."""
+    return "".join(c if c.isalnum() or c in "-_." else "-" for c in family)
+
+
+def family_of(config: dict) -> envs.Family:
+    """A run's family: a built-in one by name, or the one from any env that its config describes."""
+    spec = config.get("family_spec")
+    if spec is None:
+        if config["family"] not in FAMILIES:
+            raise BadInput(f"unknown family {config['family']!r} in config.json")
+        return FAMILIES[config["family"]]
+    try:
+        return envs.Family(**{**spec, "test_tasks": tuple(spec["test_tasks"])})
+    except (TypeError, KeyError):
+        raise BadInput("config.json's family_spec is damaged: restore it, or start the run again") from None
 
 
 def read_json(path: Path, what: str, recover: str):
@@ -402,17 +501,27 @@ class Run:
         self.checkpoint_every_s = CHECKPOINT_EVERY_S
 
     @classmethod
-    def prepare(cls, family: str, mdps: int | None, preset: str, seed: int, device: str,
+    def prepare(cls, family: str | envs.Family, mdps: int | None, preset: str, seed: int, device: str,
                 out: Path | None, precision: str = "auto", train_tasks: list[float] | None = None,
                 extra: dict | None = None) -> Run:
         """Validate the request and create (or reopen, for a resume) the run folder and its config.
-        ``train_tasks`` (default: the family's N evenly spaced) and ``extra`` keys of the config are
-        for data that comes from elsewhere (``data.py``)."""
-        if family not in FAMILIES:
-            raise BadInput(f"unknown family {family!r}; choose one of {', '.join(FAMILIES)}")
+        ``family`` is a built-in family's name or a family from any env (``env_family``), whose
+        description the config keeps. ``train_tasks`` (default: the family's N evenly spaced) and
+        ``extra`` keys of the config are for data that comes from elsewhere (``data.py``)."""
+        if isinstance(family, envs.Family):
+            fam = family
+            extra = {**(extra or {}), "family_spec": {**asdict(fam), "test_tasks": list(fam.test_tasks)}}
+            if mdps is not None and mdps != fam.default_mdps:
+                raise BadInput(f"--mdps {mdps}, but --tasks gives {fam.default_mdps} train tasks; leave --mdps out")
+            if train_tasks is None:
+                raise BadInput(f"a family from {fam.env_id} needs its train tasks")
+        elif family not in FAMILIES:
+            raise BadInput(f"unknown family {family!r}; choose one of {', '.join(FAMILIES)}, or --env-id")
+        else:
+            fam = FAMILIES[family]
+        family = fam.name
         if preset not in PRESETS:
             raise BadInput(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
-        fam = FAMILIES[family]
         n = fam.default_mdps if mdps is None else mdps
         if not 1 <= n <= MAX_MDPS:
             raise BadInput(f"--mdps must be in [1, {MAX_MDPS}], got {n}")
@@ -422,7 +531,7 @@ class Run:
         requested, precision = precision, resolve_precision(precision, preset, family, device)
         if out is None:
             stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
-            out = Path("runs") / f"{family}-n{n}-s{seed}-{stamp}"
+            out = Path("runs") / f"{file_name(family)}-n{n}-s{seed}-{stamp}"
         config = {
             "bmrl_run": 1, "family": family, "env_id": fam.env_id, "parameter": fam.parameter,
             "mdps": n, "train_tasks": fam.train_tasks(n) if train_tasks is None else train_tasks,
@@ -437,9 +546,9 @@ class Run:
             existing = {"precision": "fp32", **read_config(out)}  # runs from before --precision are fp32
             if requested == "auto":  # resuming with the default keeps the run's own precision
                 config["precision"] = existing["precision"]
-            keys = ("family", "mdps", "preset", "seed", "precision")
-            if any(existing.get(key) != config[key] for key in keys):
-                held = ", ".join(f"{key}={existing.get(key)}" for key in keys)
+            keys = ("family", "mdps", "preset", "seed", "precision", "family_spec")
+            if any(existing.get(key) != config.get(key) for key in keys):
+                held = ", ".join(f"{key}={existing.get(key)}" for key in keys if key in existing)
                 raise BadInput(f"--out {out} holds another run ({held}); choose another folder")
             run = cls(out, {**existing, "device": device})  # a resumed run uses this machine's device
             run.lock()
@@ -464,8 +573,10 @@ class Run:
                                    "device", "phases") if key not in config]
         if missing:
             raise BadInput(f"{path}/config.json lacks {', '.join(missing)}")
-        if config["family"] not in FAMILIES:
-            raise BadInput(f"{path}: unknown family {config['family']!r} in config.json")
+        try:
+            family_of(config)
+        except BadInput as e:
+            raise BadInput(f"{path}: {e}") from None
         run = cls(path, {**config, "device": resolve_device(device)})
         run.lock()
         run.done()
@@ -492,6 +603,11 @@ class Run:
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
         _LOCKS[key] = fd
+
+    @property
+    def offline(self) -> bool:
+        """The run's data came with no env to roll out in (``bmrl import --no-env``)."""
+        return self.config["env_id"] is None
 
     def seed(self, name: str) -> int:
         """The seed of one part of the run: the run's seed plus that part's offset."""
@@ -542,8 +658,11 @@ class Run:
             raise BadInput(f"{self.path} has no {phase} phase yet: run `bmrl {phase} {self.path}` first")
 
     def spaces(self) -> tuple[int, int, float]:
-        """obs_dim, act_dim and the action bound of the run's env."""
-        env = gym.make(self.config["env_id"])
+        """obs_dim, act_dim and the action bound of the run's env (or, with none, of its data)."""
+        if self.offline:
+            spaces = self.config["spaces"]
+            return spaces["obs_dim"], spaces["act_dim"], spaces["action_bound"]
+        env = family_of(self.config).make(self.config["train_tasks"][0])
         env.close()
         return env.observation_space.shape[0], env.action_space.shape[0], float(env.action_space.high[0])
 
@@ -759,11 +878,12 @@ def extract(run: Run, progress: Progress) -> None:
             rows.append(f"{updates},{task:.6g},{value:.6g},{disc:.6g},{ret:.6g}")
 
     baseline = batch_sac(run, progress, "batch_sac", "extract: Batch SAC (merged)", [merged], settings["batch_sac"],
-                         max_action, value_check, chunks=10, extra={"rows": rows})
+                         max_action, None if run.offline else value_check, chunks=10, extra={"rows": rows})
     save("Batch SAC baseline", baseline, sac.save_agent, baselines / "batch_sac.safetensors")
-    run.folder("curves")
-    run.write("curves/batch_sac_value.csv", "\n".join(["updates,task,value_estimate,discounted_return,return", *rows])
-              + "\n")
+    if rows:  # none where the data came with no env
+        run.folder("curves")
+        run.write("curves/batch_sac_value.csv", "\n".join(["updates,task,value_estimate,discounted_return,return",
+                                                           *rows]) + "\n")
     if teacher["kind"] == "bcq":
         # The second context-free baseline: one BCQ, with the teachers' settings, on all batches merged.
         merged_bcq = bcq_agents(run, progress, "bcq_merged", "extract: BCQ (merged)", [merged], cfg, max_action)
@@ -805,10 +925,18 @@ def distill(run: Run, progress: Progress) -> None:
                   f"(regret {mean['q_regret']:.2f} spreads); embedding -> task R² {kept['probe']['r2_buffer']:.2f}")
 
 
+NO_ENV = ("{phase}: the data came with no env to roll out in, so nothing to do; what can be measured offline, "
+          "what the distillation kept of its teachers on held-out transitions and the embedding probe, is in "
+          "model/fidelity.json (bmrl report)")
+
+
 @phase("oracle")
 def oracle(run: Run, progress: Progress) -> None:
     """The paper's comparison: SAC trained online from scratch on each test task, with the per-MDP
     budget of the collect phase. It is the normalized score's reference and never trains tiMe."""
+    if run.offline:
+        progress.note(NO_ENV.format(phase="oracle"))
+        return
     tasks = run.config["test_tasks"]
     agent, _, curve = sac_online(run, progress, "oracle", "oracle: SAC on the test tasks", tasks)
     save("oracle", agent, sac.save_agent, run.folder("oracle") / "oracle.safetensors")
@@ -838,7 +966,7 @@ def sweep_tasks(config: dict) -> list[float]:
 def evaluation_tasks(config: dict, tasks: list[float] | None = None) -> list[float]:
     """``tasks``, checked against the family's interval (default: train, test and sweep tasks), sorted
     and without repeats."""
-    fam = FAMILIES[config["family"]]
+    fam = family_of(config)
     if tasks:
         if len(tasks) > MAX_TASKS:
             raise BadInput(f"at most {MAX_TASKS} tasks per evaluation, got {len(tasks)}")
@@ -917,6 +1045,8 @@ def evaluate_tasks(run: Run, progress: Progress, tasks: list[float] | None = Non
                    episodes: int | None = None) -> list[dict]:
     """Zero-shot evaluation of tiMe and the baselines on ``tasks`` (default: train, test and sweep
     tasks, with tiMe's embeddings logged too); merges its records into eval/results.json."""
+    if run.offline:
+        raise BadInput(NO_ENV.format(phase="evaluate").replace("so nothing to do", "so no task to roll out in"))
     run.require("distill")
     config = run.config
     default_tasks = not tasks
@@ -969,6 +1099,9 @@ def evaluate_tasks(run: Run, progress: Progress, tasks: list[float] | None = Non
 def evaluate(run: Run, progress: Progress, episodes: int | None = None) -> None:
     """The evaluate phase: ``evaluate_tasks`` on the default tasks (records for other tasks, from
     ``evaluate_tasks`` alone, do not stand in for it)."""
+    if run.offline:
+        progress.note(NO_ENV.format(phase="evaluate"))
+        return
     evaluate_tasks(run, progress, None, episodes)
 
 
@@ -1022,6 +1155,9 @@ def diagnosis(run: Run, model: tiMe.TiMe, teachers: tiMe.Teachers, batches: list
 @phase("diagnose", needs="distill")
 def diagnose(run: Run, progress: Progress, episodes: int | None = None) -> None:
     """Writes ``diagnosis`` to eval/diagnosis.json."""
+    if run.offline:
+        progress.note(NO_ENV.format(phase="diagnose"))
+        return
     batches = run.buffers(progress)
     model = run.weights("model", "model/time.safetensors", tiMe.load_model)
     teachers = run.weights("teachers", "teachers/teachers.safetensors", tiMe.load_teachers, run.config["mdps"])

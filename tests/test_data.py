@@ -136,6 +136,22 @@ def test_export_then_import_gives_identical_arrays(own, walks, minari, tmp_path,
     assert set(config["imported"]["sources"][0]["sha256"]) == {"metadata.json", "main_data.hdf5"}
 
 
+def test_a_run_exported_and_imported_again_gives_the_same_results(minari, tmp_path):
+    """The issue's round trip: a finished point run, exported as Minari datasets and imported into a
+    fresh folder with the same seed, trains the same teachers and model and evaluates the same."""
+    original, again = tmp_path / "original", tmp_path / "again"
+    result = invoke("run", "point", "--preset", "smoke", "--seed", "4", "--no-oracle", "--out", original)
+    assert result.exit_code == 0, result.output
+    assert invoke("export", original, "--minari", "--root", tmp_path / "m").exit_code == 0
+    ids = [f"bmrl/point/task_{k:02d}-v0" for k in range(3)]
+    result = invoke("import", *ids, "--root", tmp_path / "m", "--out", again, "--preset", "smoke", "--seed", "4")
+    assert result.exit_code == 0, result.output
+    assert invoke("run", "--out", again, "--no-oracle").exit_code == 0
+    for name in ("teachers/teachers.safetensors", "baselines/batch_sac.safetensors", "model/time.safetensors",
+                 "eval/results.json", "model/fidelity.json"):
+        assert (original / name).read_bytes() == (again / name).read_bytes(), name
+
+
 def test_datasets_written_by_minari_itself_import(walks, minari, tmp_path):
     """Minari's own API, by folder: next_obs is observations[1:], and an episode that stops without a
     flag is marked truncated there (as Minari's collector marks it)."""
@@ -181,7 +197,7 @@ REFUSED_MINARI = {
         env=POINT.make(0.0), observation_space=gym.spaces.Box(-np.inf, np.inf, (3,)))],
     "NaN or inf in rewards": lambda m, w: [make_dataset(m, "a-v0", with_nan(w[0]), env=POINT.make(0.0))],
     "holds no transitions": lambda m, w: [make_dataset(m, "a-v0", [], env=POINT.make(0.0))],
-    "Pendulum-v1 is not a bmrl family's": lambda m, w: [make_dataset(m, "a-v0", [], env="Pendulum-v1")],
+    "Pendulum-v1 is no bmrl family's": lambda m, w: [make_dataset(m, "a-v0", [], env="Pendulum-v1")],
     "has no env spec": lambda m, w: [make_dataset(
         m, "a-v0", minari_episodes(w[0]), observation_space=POINT.make(0.0).observation_space,
         action_space=POINT.make(0.0).action_space)],
@@ -254,3 +270,89 @@ def test_without_minari_the_commands_say_how_to_install_it(own, monkeypatch, tmp
     assert_bad_input(invoke("export", run, "--minari", "--root", tmp_path), 'pip install -e ".[minari]"')
     assert_bad_input(invoke("import", "bmrl/point/task_00-v0", "--out", tmp_path / "run"),
                      'pip install -e ".[minari]"')
+
+
+# --------------------------------------------------------------------------- data of any env, or of none
+
+
+def pendulum_batch(g, seed):
+    """Two episodes of random actions in gymnasium's Pendulum at gravity ``g`` (its actions in [-2, 2])."""
+    env = gym.make("Pendulum-v1", g=g)
+    rng = np.random.default_rng(seed)
+    rows = {key: [] for key in KEYS}
+    for episode in range(2):
+        obs, _ = env.reset(seed=seed * 10 + episode)
+        done = False
+        while not done:
+            action = rng.uniform(-2, 2, 1)
+            next_obs, reward, term, trunc, _ = env.step(action)
+            for key, value in zip(KEYS, (obs, action, reward, next_obs, term, trunc)):
+                rows[key].append(value)
+            obs, done = next_obs, term or trunc
+    return {key: np.asarray(value, dtype=np.float32) for key, value in rows.items()}
+
+
+GRAVITIES = [8.0, 10.0, 12.0]
+
+
+@pytest.fixture
+def pendulums(minari):
+    """Minari datasets of an env that is no bmrl family's, written by Minari's own API."""
+    return [make_dataset(minari, f"pendulum/g{g:.0f}-v0", minari_episodes(pendulum_batch(g, k)),
+                         env=gym.make("Pendulum-v1", g=g)) for k, g in enumerate(GRAVITIES)]
+
+
+def test_datasets_of_any_env_import_and_run_end_to_end(pendulums, tmp_path):
+    assert_bad_input(invoke("import", *pendulums, "--out", tmp_path / "run"), "give --task-kwarg")
+    result = invoke("import", *pendulums, "--task-kwarg", "g", "--out", tmp_path / "run", "--preset", "smoke")
+    assert result.exit_code == 0, result.output
+    assert "go on with: bmrl run --out" in result.output
+    config = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert config["env_id"] == "Pendulum-v1" and config["parameter"] == "g" and config["train_tasks"] == GRAVITIES
+    assert config["family_spec"]["test_tasks"] == [8.5, 10.5]  # a quarter of the way from one to the next
+    assert_same_batches(run_batches(tmp_path / "run", 3), [pendulum_batch(g, k) for k, g in enumerate(GRAVITIES)])
+    result = invoke("run", "--out", tmp_path / "run")  # the run's own settings
+    assert result.exit_code == 0, result.output
+    records = json.loads((tmp_path / "run" / "eval" / "results.json").read_text())
+    assert {r["task"] for r in records if r["method"] == "tiMe" and r["split"] == "test"} == {8.5, 10.5}
+
+
+def test_data_with_no_env_is_measured_offline(pendulums, minari, tmp_path):
+    run = tmp_path / "run"
+    result = invoke("import", *pendulums, "--task-kwarg", "g", "--no-env", "--out", run, "--preset", "smoke")
+    assert result.exit_code == 0, result.output
+    config = json.loads((run / "config.json").read_text())
+    assert config["env_id"] is None and config["spaces"] == {"obs_dim": 3, "act_dim": 1, "action_bound": 2.0}
+    result = invoke("run", "--out", run)
+    assert result.exit_code == 0, result.output
+    assert "evaluate: the data came with no env to roll out in" in result.output
+    assert "what tiMe kept of its teachers" in result.output  # the offline figures
+    kept = json.loads((run / "model" / "fidelity.json").read_text())
+    assert [row["task"] for row in kept["per_task"]] == GRAVITIES and "r2_buffer" in kept["probe"]
+    assert not (run / "eval" / "results.json").exists() and not (run / "oracle").exists()
+    result = invoke("evaluate", run)
+    assert result.exit_code == 0 and "no env to roll out in" in result.output, result.output
+    assert_bad_input(invoke("evaluate", run, "--task", "9"), "no env to roll out in")
+    assert_bad_input(invoke("export", run, "--minari", "--root", tmp_path / "m"), "came with no env")
+    assert_bad_input(invoke("import", *pendulums, "--task-kwarg", "g", "--no-env", "--env-id", "Pendulum-v1",
+                            "--out", tmp_path / "other"), "not both")
+
+
+def test_buffer_folders_of_any_env_or_of_none(tmp_path):
+    folder = write_buffer_folder(tmp_path / "pendulums", [pendulum_batch(g, k) for k, g in enumerate(GRAVITIES)],
+                                 GRAVITIES)
+    files = {f"task_{k:02d}.npz": g for k, g in enumerate(GRAVITIES)}
+    (folder / "tasks.json").write_text(json.dumps({"env_id": "Pendulum-v1", "parameter": "g", "files": files}))
+    result = invoke("import", folder, "--out", tmp_path / "run", "--preset", "smoke")
+    assert result.exit_code == 0, result.output
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["env_id"] == "Pendulum-v1"
+    assert_bad_input(invoke("import", folder, "--no-env", "--out", tmp_path / "o1"), "not by --env-id")
+    spec = {"parameter": "g", "action_bound": 2.0, "files": files}
+    (folder / "tasks.json").write_text(json.dumps(spec))
+    result = invoke("import", folder, "--out", tmp_path / "offline", "--preset", "smoke")
+    assert result.exit_code == 0, result.output
+    assert json.loads((tmp_path / "offline" / "config.json").read_text())["spaces"]["action_bound"] == 2.0
+    (folder / "tasks.json").write_text(json.dumps({**spec, "action_bound": 1.0}))
+    assert_bad_input(invoke("import", folder, "--out", tmp_path / "o2"), "actions beyond the bound 1")
+    (folder / "tasks.json").write_text(json.dumps({**spec, "env_id": "Pendulum-v1"}))
+    assert_bad_input(invoke("import", folder, "--out", tmp_path / "o3"), "must hold")
