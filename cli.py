@@ -18,6 +18,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsed
 from rich.progress import Progress as RichBars
 from rich.table import Table
 
+import cluster
 import data
 import pipeline
 import report
@@ -127,6 +128,15 @@ CHECKPOINT_EVERY = typer.Option(pipeline.CHECKPOINT_EVERY_S, "--checkpoint-every
                                 "about this much, and the same command goes on from the last one")
 OUT = typer.Option(None, help="run folder (default: runs/<family>-n<N>-s<seed>-<time>); an unfinished run "
                    "there is resumed")
+GROUPS = typer.Option(1, "--groups", help="collect, the teachers and the oracle in G contiguous groups of MDPs, "
+                      "each one batched model with a seed of its own (recorded in config.json)")
+ENGINE = typer.Option("serial", "--engine", help="where the groups run: serial (one after another, here) or ray "
+                      "(Ray tasks: a local Ray, or the cluster of --ray-address / RAY_ADDRESS); same results")
+RAY_ADDRESS = typer.Option(None, "--ray-address", help="an existing Ray cluster's address (default: RAY_ADDRESS, "
+                           "else a local Ray started here)")
+RAY_CPUS = typer.Option(1.0, "--ray-cpus", min=0, help="CPUs Ray reserves for each group's task")
+RAY_GPUS = typer.Option(0.0, "--ray-gpus", min=0, help="GPUs Ray reserves for each group's task")
+RAY_RETRIES = typer.Option(2, "--ray-retries", min=0, help="times Ray retries a group's task that failed")
 ENV_ID = typer.Option(None, "--env-id", help="instead of a family, any gymnasium env whose MDPs differ in one "
                       "keyword: a registered id, or module:Id whose module registers Id when imported")
 TASK_KWARG = typer.Option(None, "--task-kwarg", help="with --env-id: the env's constructor keyword the MDPs differ in")
@@ -135,9 +145,28 @@ TEST_TASKS = typer.Option(None, "--test-tasks", help="with --env-id: unseen test
                           "a quarter of the way between train tasks near both ends and the middle)")
 
 
+def how_to_run(checkpoint_every: float, engine: str = "serial", ray_address: str | None = None,
+               ray_cpus: float = 1.0, ray_gpus: float = 0.0, ray_retries: int = 2):
+    """The settings of a command that change how it runs, never what it computes, checked before
+    anything is written; ``(run)`` applies them to a run."""
+    if engine not in cluster.ENGINES:
+        raise pipeline.BadInput(f"unknown engine {engine!r}; choose one of {', '.join(cluster.ENGINES)}")
+    if engine == "ray":
+        try:
+            cluster.ray_module()
+        except cluster.ClusterError as e:
+            raise pipeline.BadInput(str(e)) from None
+
+    def apply(run: pipeline.Run) -> pipeline.Run:
+        run.checkpoint_every_s, run.engine = checkpoint_every, engine
+        run.ray = cluster.RayOptions(ray_address, ray_cpus, ray_gpus, ray_retries)
+        return run
+    return apply
+
+
 def start_run(family: str | None, env_id: str | None, task_kwarg: str | None, tasks: str | None,
               test_tasks: str | None, mdps: int | None, preset: str, seed: int, device: str, out: Path | None,
-              precision: str) -> pipeline.Run:
+              precision: str, groups: int) -> pipeline.Run:
     """A run of a built-in family, or of the family from ``--env-id``; with neither, the run that
     ``out`` holds, on its own settings, or else a new run of ``point``."""
     if env_id is None:
@@ -146,14 +175,16 @@ def start_run(family: str | None, env_id: str | None, task_kwarg: str | None, ta
         if family is None and out is not None and (out / "config.json").is_file():
             run = pipeline.Run.open(out, device)
         else:
-            run = pipeline.Run.prepare(family or "point", mdps, preset, seed, device, out, precision)
+            run = pipeline.Run.prepare(family or "point", mdps, preset, seed, device, out, precision,
+                                       groups=groups)
     else:
         if family is not None:
             raise pipeline.BadInput(f"give a family ({family}) or --env-id, not both")
         train = None if tasks is None else pipeline.parse_tasks(tasks, "--tasks")
         test = None if test_tasks is None else pipeline.parse_tasks(test_tasks, "--test-tasks")
         fam = pipeline.env_family(env_id, task_kwarg, train, test)
-        run = pipeline.Run.prepare(fam, mdps, preset, seed, device, out, precision, train_tasks=train)
+        run = pipeline.Run.prepare(fam, mdps, preset, seed, device, out, precision, train_tasks=train,
+                                   groups=groups)
     announce(run)
     return run
 
@@ -178,31 +209,34 @@ def families() -> None:
 def collect(family: str = typer.Argument(None, help=FAMILY), mdps: int = MDPS, preset: str = PRESET,
             seed: int = SEED, device: str = DEVICE, precision: str = PRECISION, out: Path = OUT,
             checkpoint_every: float = CHECKPOINT_EVERY, env_id: str = ENV_ID, task_kwarg: str = TASK_KWARG,
-            tasks: str = TASKS, test_tasks: str = TEST_TASKS) -> None:
+            tasks: str = TASKS, test_tasks: str = TEST_TASKS, groups: int = GROUPS, engine: str = ENGINE,
+            ray_address: str = RAY_ADDRESS, ray_cpus: float = RAY_CPUS, ray_gpus: float = RAY_GPUS,
+            ray_retries: int = RAY_RETRIES) -> None:
     """Phase 0: train SAC online on each train MDP and keep its replay buffer as the data."""
     with one_line_errors():
         if family is None and env_id is None:
             raise pipeline.BadInput("name a family (bmrl families lists them) or give --env-id")
-        run = start_run(family, env_id, task_kwarg, tasks, test_tasks, mdps, preset, seed, device, out, precision)
-        run.checkpoint_every_s = checkpoint_every
+        how = how_to_run(checkpoint_every, engine, ray_address, ray_cpus, ray_gpus, ray_retries)
+        run = how(start_run(family, env_id, task_kwarg, tasks, test_tasks, mdps, preset, seed, device, out,
+                            precision, groups))
         with RichProgress() as progress:
             pipeline.collect(run, progress)
     console.print(f"buffers in {run.path / 'buffers'}")
 
 
-def one_phase(run: Path, phase, device: str, checkpoint_every: float) -> None:
+def one_phase(run: Path, phase, device: str, checkpoint_every: float, *where) -> None:
     """One phase on an existing run folder, as its own command."""
     with one_line_errors(), RichProgress() as progress:
-        folder = pipeline.Run.open(run, device)
-        folder.checkpoint_every_s = checkpoint_every
-        phase(folder, progress)
+        how = how_to_run(checkpoint_every, *where)
+        phase(how(pipeline.Run.open(run, device)), progress)
 
 
 @app.command()
 def extract(run: Path = typer.Argument(..., help="a run folder with buffers"), device: str = DEVICE,
-            checkpoint_every: float = CHECKPOINT_EVERY) -> None:
+            checkpoint_every: float = CHECKPOINT_EVERY, engine: str = ENGINE, ray_address: str = RAY_ADDRESS,
+            ray_cpus: float = RAY_CPUS, ray_gpus: float = RAY_GPUS, ray_retries: int = RAY_RETRIES) -> None:
     """Phase 1: teachers per MDP (BCQ, or Batch SAC for the toy) and the Batch SAC baseline."""
-    one_phase(run, pipeline.extract, device, checkpoint_every)
+    one_phase(run, pipeline.extract, device, checkpoint_every, engine, ray_address, ray_cpus, ray_gpus, ray_retries)
     console.print(f"teachers in {run / 'teachers'}")
 
 
@@ -221,12 +255,14 @@ def evaluate(
     episodes: int = typer.Option(None, help="episodes per task (default: the preset's)"),
     oracle: bool = typer.Option(False, "--oracle", help="first train the oracle (SAC from scratch on each "
                                 "test task, the collect budget) if the run has none"),
-    device: str = DEVICE, checkpoint_every: float = CHECKPOINT_EVERY,
+    device: str = DEVICE, checkpoint_every: float = CHECKPOINT_EVERY, engine: str = ENGINE,
+    ray_address: str = RAY_ADDRESS, ray_cpus: float = RAY_CPUS, ray_gpus: float = RAY_GPUS,
+    ray_retries: int = RAY_RETRIES,
 ) -> None:
     """Zero-shot evaluation: tiMe, each MDP's teacher, the oracle, the context-free baselines, random."""
     with one_line_errors():
-        folder = pipeline.Run.open(run, device)
-        folder.checkpoint_every_s = checkpoint_every
+        how = how_to_run(checkpoint_every, engine, ray_address, ray_cpus, ray_gpus, ray_retries)
+        folder = how(pipeline.Run.open(run, device))
         pipeline.checked_episodes(episodes, folder.config)
         with RichProgress() as progress:
             if oracle:
@@ -287,11 +323,14 @@ def run(
     oracle: bool = typer.Option(True, help="train the oracle (SAC from scratch on each test task) that "
                                 "normalized scores are measured against"),
     env_id: str = ENV_ID, task_kwarg: str = TASK_KWARG, tasks: str = TASKS, test_tasks: str = TEST_TASKS,
+    groups: int = GROUPS, engine: str = ENGINE, ray_address: str = RAY_ADDRESS, ray_cpus: float = RAY_CPUS,
+    ray_gpus: float = RAY_GPUS, ray_retries: int = RAY_RETRIES,
 ) -> None:
     """The whole pipeline: collect -> extract -> distill -> oracle -> evaluate -> diagnose -> report."""
     with one_line_errors():
-        folder = start_run(family, env_id, task_kwarg, tasks, test_tasks, mdps, preset, seed, device, out, precision)
-        folder.checkpoint_every_s = checkpoint_every
+        how = how_to_run(checkpoint_every, engine, ray_address, ray_cpus, ray_gpus, ray_retries)
+        folder = how(start_run(family, env_id, task_kwarg, tasks, test_tasks, mdps, preset, seed, device, out,
+                               precision, groups))
         with RichProgress() as progress:
             for phase in pipeline.PHASES:
                 if oracle or phase is not pipeline.oracle:

@@ -37,6 +37,7 @@ from safetensors.torch import load_file
 from safetensors.torch import save as safetensors_bytes
 
 import bcq
+import cluster
 import envs
 import report
 import sac
@@ -219,7 +220,9 @@ def phase_settings(preset: str, family: str, precision: str = "fp32") -> dict:
 # What each phase adds to the run's seed, so that no two phases draw the same random numbers. A run
 # records the table in config.json ("seed_offsets"); runs from before the table use these values,
 # which are the ones those runs had. (sac.py and bcq.py add 10_000 for their own evaluations, and
-# tiMe.py's command line 20_000 for its test: those stay each file's own business.)
+# tiMe.py's command line 20_000 for its test: those stay each file's own business.) Group g of a
+# per-MDP phase adds g times GROUP_SEED_STRIDE, which is above every offset (``group_seed``).
+GROUP_SEED_STRIDE = 100_000
 SEED_OFFSETS = {"collect": 0, "teachers": 1, "batch_sac": 2, "distill": 3, "bcq_merged": 4,
                 "value_check": 30_000, "evaluate": 40_000, "oracle": 50_000, "diagnose": 60_000}
 
@@ -499,12 +502,14 @@ class Run:
     def __init__(self, path: Path, config: dict):
         self.path, self.config = path, config
         self.checkpoint_every_s = CHECKPOINT_EVERY_S
+        self.engine, self.ray = "serial", cluster.RayOptions()  # where the groups run: never changes a result
 
     @classmethod
     def prepare(cls, family: str | envs.Family, mdps: int | None, preset: str, seed: int, device: str,
                 out: Path | None, precision: str = "auto", train_tasks: list[float] | None = None,
-                extra: dict | None = None) -> Run:
+                extra: dict | None = None, groups: int = 1) -> Run:
         """Validate the request and create (or reopen, for a resume) the run folder and its config.
+        ``groups``: the per-MDP phases in that many groups of MDPs, each a model with a seed of its own.
         ``family`` is a built-in family's name or a family from any env (``env_family``), whose
         description the config keeps. ``train_tasks`` (default: the family's N evenly spaced) and
         ``extra`` keys of the config are for data that comes from elsewhere (``data.py``)."""
@@ -527,6 +532,8 @@ class Run:
             raise BadInput(f"--mdps must be in [1, {MAX_MDPS}], got {n}")
         if not 0 <= seed < 2**31:  # phases add offsets to the seed; numpy takes 0 .. 2**32 - 1
             raise BadInput(f"--seed must be in [0, 2**31), got {seed}")
+        if not 1 <= groups <= n:
+            raise BadInput(f"--groups must be in [1, {n}] (the number of MDPs), got {groups}")
         device = resolve_device(device)
         requested, precision = precision, resolve_precision(precision, preset, family, device)
         if out is None:
@@ -537,16 +544,17 @@ class Run:
             "mdps": n, "train_tasks": fam.train_tasks(n) if train_tasks is None else train_tasks,
             "test_tasks": list(fam.test_tasks),
             "preset": preset, "seed": seed, "seed_offsets": SEED_OFFSETS, "precision": precision,
+            "groups": groups, "group_seed_stride": GROUP_SEED_STRIDE,
             "device": device, "versions": versions(), "phases": phase_settings(preset, family, precision),
             **(extra or {}),
         }
         if out.exists() and not out.is_dir():
             raise BadInput(f"--out {out} exists and is not a folder")
         if out.is_dir() and any(p.name != ".lock" for p in out.iterdir()):  # a lock alone: nothing was written
-            existing = {"precision": "fp32", **read_config(out)}  # runs from before --precision are fp32
+            existing = {"precision": "fp32", "groups": 1, **read_config(out)}  # as runs from before these were
             if requested == "auto":  # resuming with the default keeps the run's own precision
                 config["precision"] = existing["precision"]
-            keys = ("family", "mdps", "preset", "seed", "precision", "family_spec")
+            keys = ("family", "mdps", "preset", "seed", "precision", "family_spec", "groups")
             if any(existing.get(key) != config.get(key) for key in keys):
                 held = ", ".join(f"{key}={existing.get(key)}" for key in keys if key in existing)
                 raise BadInput(f"--out {out} holds another run ({held}); choose another folder")
@@ -620,7 +628,7 @@ class Run:
     def write(self, name: str, data) -> None:
         """Write a file of the run atomically: a dict of arrays as .npz, bytes as they are, a str as
         text, else JSON. A write that fails is one line naming the file (BadInput)."""
-        if name.endswith(".npz"):
+        if name.endswith(".npz") and not isinstance(data, bytes):
             out = io.BytesIO()
             np.savez(out, **data)
             data = out.getvalue()
@@ -773,6 +781,10 @@ def phase(name: str, needs: str | None = None, note: str = "{name}: already done
             run.mark_done(name, time.perf_counter() - start)
             for checkpoint in (run.path / "checkpoints").glob(f"{name}*.safetensors"):
                 checkpoint.unlink()
+            for part in (run.path / "groups").glob(f"{name}*"):  # the groups' marks and files, now merged
+                part.unlink()
+            if (run.path / "groups").is_dir() and not any((run.path / "groups").iterdir()):
+                (run.path / "groups").rmdir()
         return run_phase
     return wrap
 
@@ -788,13 +800,104 @@ def save(name: str, network: torch.nn.Module, save_file, path: Path) -> None:
     save_file(network, path)
 
 
-def sac_online(run: Run, progress: Progress, name: str, description: str, tasks: list[float],
-               show_eval: bool = False):
-    """SAC from scratch on each of ``tasks`` with the collect phase's settings, seeded by the run's
-    seed for ``name``, with checkpoints: (agent, buffer, curve)."""
-    sac_cfg = sac.SACConfig(**run.config["phases"]["collect"])
+# --------------------------------------------------------------------------- groups of MDPs
+#
+# Collect, the teachers and the oracle train one model per MDP. ``--groups G`` splits the MDPs into G
+# contiguous groups, each one batched model with a seed of its own, run by ``--engine`` (cluster.py).
+# A group's work reads no file of the run folder and returns the files it made, which ``run_groups``
+# writes with the group's mark (RUN/groups/<phase>_gXX.json) as it finishes: a run killed halfway
+# redoes only the groups that are missing. Several groups' weights are then merged into the one
+# batched file of all K that the later phases read.
+
+
+def group_indices(n: int, groups: int) -> list[list[int]]:
+    """``n`` MDPs (or test tasks) in ``groups`` contiguous groups whose sizes differ by at most one;
+    fewer groups where ``n`` is smaller."""
+    return [part.tolist() for part in np.array_split(np.arange(n), min(groups, n))]
+
+
+def group_jobs(run: Run, progress: Progress, key: str, description: str, n: int, total: int,
+               make_args: Callable[[int, list[int], str], tuple], work) -> list[cluster.Job]:
+    """One job per group of ``n`` items: ``work(progress, *make_args(g, indices, shown))``, where
+    ``shown`` is the group's description. In-process, a group also gets checkpoints in the run folder
+    every ``total / 20`` steps at most, named ``key`` (one group: as runs without groups had them)
+    or ``key-gXX``."""
+    parts = group_indices(n, run.config.get("groups", 1))
+    jobs = []
+    for g, indices in enumerate(parts):
+        one = len(parts) == 1
+        shown = description if one else f"{description} group {g + 1}/{len(parts)}"
+        checkpoints = Checkpoints(run, progress, key if one else f"{key}-g{g:02d}", total)
+        jobs.append(cluster.Job(shown, work, make_args(g, indices, shown), key=f"{key}_g{g:02d}",
+                                local=lambda c=checkpoints: {"checkpoint": c, "resume": c.resume()}))
+    return jobs
+
+
+def run_groups(run: Run, progress: Progress, jobs: list[cluster.Job]) -> None:
+    """Run the jobs that have no mark yet on the run's engine, writing each one's files as it ends."""
+    todo = []
+    for job in jobs:
+        if (run.path / "groups" / f"{job.key}.json").exists():
+            progress.note(f"{job.name}: already done")
+        else:
+            todo.append(job)
+
+    def on_done(job: cluster.Job, files: dict[str, bytes]) -> None:
+        for name, data in files.items():  # an OSError here is the phase's one line (``phase``)
+            run.folder(str(Path(name).parent))
+            sac.write_atomic(run.path / name, data)
+        run.folder("groups")
+        run.write(f"groups/{job.key}.json", {"files": sorted(files),
+                                             "finished": datetime.now().isoformat(timespec="seconds")})
+
+    try:
+        cluster.run_jobs(todo, run.engine, progress, on_done, run.ray)
+    except cluster.ClusterError as e:
+        raise BadInput(str(e)) from None
+
+
+def group_seed(run: Run, name: str, group: int) -> int:
+    """Group g's seed: its phase's plus g strides. Group 0's is the phase's own, so one group is the
+    run without groups, seed for seed."""
+    return run.seed(name) + run.config.get("group_seed_stride", GROUP_SEED_STRIDE) * group
+
+
+def merge_agents(parts: list[torch.nn.Module]) -> torch.nn.Module:
+    """The groups' batched agents (SAC or BCQ, in group order) as one batched agent of all K: a tensor
+    whose first dimension is K holds the groups' tensors one after another; one of 2K (the twin
+    critics, member q * K + k) does so per critic; any other tensor is shared by all agents."""
+    first, k = parts[0], sum(part.k for part in parts)
+    if isinstance(first, bcq.BCQ):
+        full = bcq.BCQ(k, first.obs_dim, first.act_dim, first.max_action, first.config)
+    else:
+        scale, bias = first.actor.action_scale.cpu().numpy(), first.actor.action_bias.cpu().numpy()
+        full = sac.SAC(k, first.obs_dim, first.act_dim, bias - scale, bias + scale, first.config)
+    merged = {}
+    for name, target in full.state_dict().items():
+        tensors = [part.state_dict()[name].cpu() for part in parts]
+        if target.shape == tensors[0].shape:
+            merged[name] = tensors[0]
+        elif target.shape[0] == k:
+            merged[name] = torch.cat(tensors)
+        else:
+            merged[name] = torch.cat([t.view(2, part.k, *t.shape[1:]) for t, part in zip(tensors, parts)], 1
+                                     ).view(target.shape)
+    full.load_state_dict(merged)
+    return full
+
+
+def merge_group_files(run: Run, paths: list[str], load, save_file, out: str) -> None:
+    """Several groups' weights files as the one file ``out`` of all K (one group's file is ``out``)."""
+    if len(paths) > 1:
+        parts = [checked(load, run.path / path) for path in paths]
+        save_file(merge_agents(parts), run.folder(str(Path(out).parent)) / Path(out).name)
+
+
+def online_sac(progress: Progress, description: str, env_id: str, parameter: str, tasks: list[float],
+               settings: dict, seed: int, device: str, show_eval: bool = False, checkpoint=None, resume=None):
+    """SAC from scratch on each of ``tasks`` with the collect phase's settings: (agent, buffer, curve)."""
+    sac_cfg = sac.SACConfig(**settings)
     bar = progress.bar(description, sac_cfg.total_steps)
-    checkpoints = Checkpoints(run, progress, name, sac_cfg.total_steps)
     last_eval = ""
 
     def on_progress(step: int, info: dict) -> None:
@@ -804,45 +907,75 @@ def sac_online(run: Run, progress: Progress, name: str, description: str, tasks:
         status = f"{info['sps'] * len(tasks):.0f} env steps/s"
         progress.update(bar, step, f"{status}  {last_eval}" if show_eval else status)
 
-    env_kwargs = [{run.config["parameter"]: task} for task in tasks]
-    return sac.train_online(run.config["env_id"], env_kwargs, sac_cfg, run.seed(name), run.config["device"],
-                            on_progress, checkpoints, checkpoints.resume())
+    env_kwargs = [{parameter: task} for task in tasks]
+    return sac.train_online(env_id, env_kwargs, sac_cfg, seed, device, on_progress, checkpoint, resume)
+
+
+def json_bytes(data) -> bytes:
+    return (json.dumps(data, indent=2) + "\n").encode()
+
+
+def collect_work(progress: Progress, description: str, env_id: str, parameter: str, tasks: list[float],
+                 indices: list[int], settings: dict, seed: int, device: str, run_seed: int, checkpoint=None,
+                 resume=None) -> dict[str, bytes]:
+    """One group of the collect phase: its MDPs' batches, their records and SAC's eval curves."""
+    _, buffer, curve = online_sac(progress, description, env_id, parameter, tasks, settings, seed, device, True,
+                                  checkpoint, resume)
+    files = {}
+    for j, (k, task) in enumerate(zip(indices, tasks)):
+        batch = buffer.to_numpy(j)
+        files[f"buffers/task_{k:02d}.npz"] = sac.batch_bytes(batch)
+        files[f"buffers/task_{k:02d}.json"] = json_bytes({
+            "env_id": env_id, "parameter": parameter, "task": task, "steps": int(len(batch["rewards"])),
+            "seed": run_seed, "source": "sac online"})
+        rows = "".join(f"{int(row[0])},{row[1 + j]:.6g}\n" for row in curve)
+        files[f"curves/task_{k:02d}.csv"] = ("env_steps,eval_return\n" + rows).encode()
+    return files
 
 
 @phase("collect", note="collect: already done in {run}")
 def collect(run: Run, progress: Progress) -> None:
     """Phase 0: online SAC on every train MDP; each replay buffer becomes that MDP's batch."""
     config = run.config
-    _, buffer, curve = sac_online(run, progress, "collect", "collect (SAC)", config["train_tasks"], show_eval=True)
-    for k, task in enumerate(config["train_tasks"]):
-        batch = buffer.to_numpy(k)
-        sac.save_batch(run.folder("buffers") / f"task_{k:02d}.npz", batch)
-        run.write(f"buffers/task_{k:02d}.json", {
-            "env_id": config["env_id"], "parameter": config["parameter"], "task": task,
-            "steps": int(len(batch["rewards"])), "seed": config["seed"], "source": "sac online"})
-        rows = "".join(f"{int(row[0])},{row[1 + k]:.6g}\n" for row in curve)
-        run.folder("curves")
-        run.write(f"curves/task_{k:02d}.csv", "env_steps,eval_return\n" + rows)
+    tasks = config["train_tasks"]
+    run_groups(run, progress, group_jobs(
+        run, progress, "collect", "collect (SAC)", len(tasks), config["phases"]["collect"]["total_steps"],
+        lambda g, indices, shown: (shown, config["env_id"], config["parameter"], [tasks[k] for k in indices], indices,
+                               config["phases"]["collect"], group_seed(run, "collect", g), config["device"],
+                               config["seed"]),
+        collect_work))
 
 
-def batch_sac(run: Run, progress: Progress, name: str, description: str, batches, settings: dict,
-              max_action: float, on_chunk=None, chunks: int = 1, extra: dict | None = None) -> sac.SAC:
-    """Batch SAC (paper section 5.1) with a bar and checkpoints: one agent per given batch, trained
-    with no env at all, seeded by the run's seed for ``name``."""
+def train_batch_sac(progress: Progress, description: str, batches, settings: dict, max_action: float, seed: int,
+                    device: str, on_chunk=None, chunks: int = 1, checkpoint=None, resume=None) -> sac.SAC:
+    """Batch SAC (paper section 5.1) with a bar: one agent per given batch, trained with no env at all."""
     updates = settings["updates"]
     bar = progress.bar(description, updates)
-    checkpoints = Checkpoints(run, progress, f"extract-{name}", updates, extra)
     return sac.train_batch_agents(batches, -max_action, max_action, sac.SACConfig(**settings["sac"]), updates,
-                                  run.seed(name), run.config["device"], rate(progress, bar, description), on_chunk,
-                                  chunks, report_every(updates), checkpoints, checkpoints.resume())
+                                  seed, device, rate(progress, bar, description), on_chunk, chunks,
+                                  report_every(updates), checkpoint, resume)
 
 
-def bcq_agents(run: Run, progress: Progress, name: str, description: str, batches, cfg: bcq.BCQConfig,
-               max_action: float) -> bcq.BCQ:
+def train_bcq(progress: Progress, description: str, batches, settings: dict, max_action: float, seed: int,
+              device: str, checkpoint=None, resume=None) -> bcq.BCQ:
+    cfg = bcq.BCQConfig(**settings)
     bar = progress.bar(description, cfg.updates)
-    checkpoints = Checkpoints(run, progress, f"extract-{name}", cfg.updates)
-    return bcq.train(batches, max_action, cfg, run.seed(name), run.config["device"],
-                     rate(progress, bar, description), report_every(cfg.updates), checkpoints, checkpoints.resume())
+    return bcq.train(batches, max_action, cfg, seed, device, rate(progress, bar, description),
+                     report_every(cfg.updates), checkpoint, resume)
+
+
+def teachers_work(progress: Progress, description: str, teacher: dict, batches, max_action: float, seed: int,
+                  device: str, out: str, checkpoint=None, resume=None) -> dict[str, bytes]:
+    """One group of teachers (BCQ, or Batch SAC for the toy), one per MDP of the group: its weights file."""
+    if teacher["kind"] == "bcq":
+        agent = train_bcq(progress, description, batches, teacher["bcq"], max_action, seed, device, checkpoint,
+                          resume)
+        refuse_diverged("BCQ teachers", agent)
+        return {out: bcq.agent_bytes(agent)}
+    agent = train_batch_sac(progress, description, batches, teacher, max_action, seed, device,
+                            checkpoint=checkpoint, resume=resume)
+    refuse_diverged("Batch SAC teachers", agent)
+    return {out: sac.agent_bytes(agent)}
 
 
 @phase("extract")
@@ -852,15 +985,19 @@ def extract(run: Run, progress: Progress) -> None:
     batches = run.buffers(progress)
     _, _, max_action = run.spaces()
     settings = config["phases"]["extract"]
-    teachers, baselines = run.folder("teachers"), run.folder("baselines")
     teacher = settings["teacher"]
-    if teacher["kind"] == "bcq":
-        cfg = bcq.BCQConfig(**teacher["bcq"])
-        agent = bcq_agents(run, progress, "teachers", "extract: BCQ teachers", batches, cfg, max_action)
-        save("BCQ teachers", agent, bcq.save_agent, teachers / "teachers.safetensors")
-    else:
-        agent = batch_sac(run, progress, "teachers", "extract: Batch SAC teachers", batches, teacher, max_action)
-        save("Batch SAC teachers", agent, sac.save_agent, teachers / "teachers.safetensors")
+    description = f"extract: {'BCQ' if teacher['kind'] == 'bcq' else 'Batch SAC'} teachers"
+    updates = teacher["bcq"]["updates"] if teacher["kind"] == "bcq" else teacher["updates"]
+    out = lambda g, indices: ("teachers/teachers.safetensors" if len(indices) == len(batches)  # noqa: E731
+                              else f"groups/extract_teachers_g{g:02d}.safetensors")
+    jobs = group_jobs(run, progress, "extract-teachers", description, len(batches), updates,
+                      lambda g, indices, shown: (shown, teacher, [batches[k] for k in indices], max_action,
+                                                 group_seed(run, "teachers", g), config["device"], out(g, indices)),
+                      teachers_work)
+    run_groups(run, progress, jobs)
+    merge_group_files(run, [job.args[-1] for job in jobs],
+                      bcq.load_agent if teacher["kind"] == "bcq" else sac.load_agent,
+                      bcq.save_agent if teacher["kind"] == "bcq" else sac.save_agent, "teachers/teachers.safetensors")
 
     # The baseline that shows MDP mis-identification: Batch SAC on all batches merged, no task
     # information. Every tenth of training, its value estimate at each train task's first state
@@ -877,19 +1014,21 @@ def extract(run: Run, progress: Progress) -> None:
                                           result["discounted_returns"][:, 0], result["returns"][:, 0]):
             rows.append(f"{updates},{task:.6g},{value:.6g},{disc:.6g},{ret:.6g}")
 
-    baseline = batch_sac(run, progress, "batch_sac", "extract: Batch SAC (merged)", [merged], settings["batch_sac"],
-                         max_action, None if run.offline else value_check, chunks=10, extra={"rows": rows})
-    save("Batch SAC baseline", baseline, sac.save_agent, baselines / "batch_sac.safetensors")
+    checkpoints = Checkpoints(run, progress, "extract-batch_sac", settings["batch_sac"]["updates"], {"rows": rows})
+    baseline = train_batch_sac(progress, "extract: Batch SAC (merged)", [merged], settings["batch_sac"], max_action,
+                               run.seed("batch_sac"), config["device"], None if run.offline else value_check, 10,
+                               checkpoints, checkpoints.resume())
+    save("Batch SAC baseline", baseline, sac.save_agent, run.folder("baselines") / "batch_sac.safetensors")
     if rows:  # none where the data came with no env
         run.folder("curves")
         run.write("curves/batch_sac_value.csv", "\n".join(["updates,task,value_estimate,discounted_return,return",
                                                            *rows]) + "\n")
     if teacher["kind"] == "bcq":
         # The second context-free baseline: one BCQ, with the teachers' settings, on all batches merged.
-        merged_bcq = bcq_agents(run, progress, "bcq_merged", "extract: BCQ (merged)", [merged], cfg, max_action)
-        save("merged BCQ baseline", merged_bcq, bcq.save_agent, baselines / "bcq_merged.safetensors")
-
-
+        checkpoints = Checkpoints(run, progress, "extract-bcq_merged", teacher["bcq"]["updates"])
+        merged_bcq = train_bcq(progress, "extract: BCQ (merged)", [merged], teacher["bcq"], max_action,
+                               run.seed("bcq_merged"), config["device"], checkpoints, checkpoints.resume())
+        save("merged BCQ baseline", merged_bcq, bcq.save_agent, run.folder("baselines") / "bcq_merged.safetensors")
 @phase("distill", needs="extract")
 def distill(run: Run, progress: Progress) -> None:
     """Phase 2: tiMe distils the teachers into Q_S (G_S, xi_S) with the set encoder f and E, P, on all
@@ -930,6 +1069,17 @@ NO_ENV = ("{phase}: the data came with no env to roll out in, so nothing to do; 
           "model/fidelity.json (bmrl report)")
 
 
+def oracle_work(progress: Progress, description: str, env_id: str, parameter: str, tasks: list[float],
+                settings: dict, seed: int, device: str, out: str, curve_out: str, checkpoint=None,
+                resume=None) -> dict[str, bytes]:
+    """One group of the oracle: its SAC agents' weights and eval curves."""
+    agent, _, curve = online_sac(progress, description, env_id, parameter, tasks, settings, seed, device,
+                                 checkpoint=checkpoint, resume=resume)
+    refuse_diverged("oracle", agent)
+    rows = "".join(f"{int(row[0])},{task:.6g},{row[1 + k]:.6g}\n" for k, task in enumerate(tasks) for row in curve)
+    return {out: sac.agent_bytes(agent), curve_out: ("env_steps,task,eval_return\n" + rows).encode()}
+
+
 @phase("oracle")
 def oracle(run: Run, progress: Progress) -> None:
     """The paper's comparison: SAC trained online from scratch on each test task, with the per-MDP
@@ -937,12 +1087,24 @@ def oracle(run: Run, progress: Progress) -> None:
     if run.offline:
         progress.note(NO_ENV.format(phase="oracle"))
         return
-    tasks = run.config["test_tasks"]
-    agent, _, curve = sac_online(run, progress, "oracle", "oracle: SAC on the test tasks", tasks)
-    save("oracle", agent, sac.save_agent, run.folder("oracle") / "oracle.safetensors")
-    rows = "".join(f"{int(row[0])},{task:.6g},{row[1 + k]:.6g}\n" for k, task in enumerate(tasks) for row in curve)
-    run.folder("curves")
-    run.write("curves/oracle.csv", "env_steps,task,eval_return\n" + rows)
+    config = run.config
+    tasks = config["test_tasks"]
+    whole = len(group_indices(len(tasks), config.get("groups", 1))) == 1
+    files = lambda g: (("oracle/oracle.safetensors", "curves/oracle.csv") if whole  # noqa: E731
+                       else (f"groups/oracle_g{g:02d}.safetensors", f"groups/oracle_g{g:02d}.csv"))
+    jobs = group_jobs(
+        run, progress, "oracle", "oracle: SAC on the test tasks", len(tasks),
+        config["phases"]["collect"]["total_steps"],
+        lambda g, indices, shown: (shown, config["env_id"], config["parameter"], [tasks[k] for k in indices],
+                                   config["phases"]["collect"], group_seed(run, "oracle", g), config["device"],
+                                   *files(g)),
+        oracle_work)
+    run_groups(run, progress, jobs)
+    if not whole:
+        merge_group_files(run, [files(g)[0] for g in range(len(jobs))], sac.load_agent, sac.save_agent,
+                          "oracle/oracle.safetensors")
+        rows = [row for g in range(len(jobs)) for row in (run.path / files(g)[1]).read_text().splitlines()[1:]]
+        run.write("curves/oracle.csv", "env_steps,task,eval_return\n" + "".join(f"{row}\n" for row in rows))
 
 
 # --------------------------------------------------------------------------- evaluation

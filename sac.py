@@ -562,13 +562,16 @@ def train_batch_agents(batches: list[dict[str, np.ndarray]], low, high, config: 
 # --------------------------------------------------------------------------- saving
 
 
-def save_agent(agent: SAC, path: str | Path, metadata: dict | None = None) -> None:
-    """Weights as safetensors (atomic); the config and shapes travel in the file's metadata."""
-    path = Path(path)
+def agent_bytes(agent: SAC, metadata: dict | None = None) -> bytes:
+    """Weights as a safetensors file's bytes; the config and shapes travel in its metadata."""
     info = {"k": agent.k, "obs_dim": agent.obs_dim, "act_dim": agent.act_dim,
             "config": asdict(agent.config), **(metadata or {})}
     tensors = {name: t.detach().cpu().contiguous() for name, t in agent.state_dict().items()}
-    write_atomic(path, safetensors_bytes(tensors, metadata={"sac": json.dumps(info)}))
+    return safetensors_bytes(tensors, metadata={"sac": json.dumps(info)})
+
+
+def save_agent(agent: SAC, path: str | Path, metadata: dict | None = None) -> None:
+    write_atomic(Path(path), agent_bytes(agent, metadata))
 
 
 def refuse_other_shapes(build: Callable[[], nn.Module], held: dict[str, tuple[int, ...]]) -> None:

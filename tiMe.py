@@ -664,6 +664,9 @@ def run_episodes(policy, env_id: str, env_kwargs: list[dict], episodes: int, see
                                     autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
     n = len(env_kwargs)
     obs, _ = envs.reset(seed=seed)
+    # A policy that samples from torch's global generator (BCQ's candidates) acts the same whatever
+    # ran before in this process: an evaluation is a function of its seed alone.
+    torch.manual_seed(seed)
     returns, discounted, velocities = (np.zeros((n, episodes)) for _ in range(3))
     running, running_discounted, speed, steps = (np.zeros(n) for _ in range(4))
     finished = np.zeros(n, dtype=int)

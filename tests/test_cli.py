@@ -82,7 +82,8 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, point_run):
 
 
 def test_imports_run_one_way():
-    """cli -> data -> pipeline -> tiMe -> bcq, sac; cli -> report; pipeline may read results through report."""
+    """cli -> data -> pipeline -> tiMe -> bcq, sac; cli -> report; pipeline may read results through report
+    and runs groups through cluster, which knows nothing of the rest."""
     project = {path.stem for path in ROOT.glob("*.py")}
 
     def imported(path):
@@ -93,9 +94,9 @@ def test_imports_run_one_way():
                   if isinstance(node, ast.ImportFrom) and node.module}
         return names & project
 
-    allowed = {"envs": set(), "sac": set(), "bcq": set(), "report": set(), "tiMe": {"bcq", "sac"},
-               "pipeline": {"bcq", "envs", "report", "sac", "tiMe"}, "data": {"envs", "pipeline", "sac"},
-               "cli": {"data", "pipeline", "report"}}
+    allowed = {"envs": set(), "sac": set(), "bcq": set(), "report": set(), "cluster": set(), "tiMe": {"bcq", "sac"},
+               "pipeline": {"bcq", "cluster", "envs", "report", "sac", "tiMe"}, "data": {"envs", "pipeline", "sac"},
+               "cli": {"cluster", "data", "pipeline", "report"}}
     assert set(allowed) == project
     for name, may in allowed.items():
         assert imported(ROOT / f"{name}.py") <= may, name

@@ -92,7 +92,7 @@ def test_extract_and_distill_killed_inside_a_training_resume_to_the_same_bytes(s
     assert list(json.loads((run / "phases.json").read_text())) == ["collect"]
     result = invoke("extract", run)
     assert result.exit_code == 0
-    assert "extract-teachers: going on from its checkpoint at 300 of 300" in result.output  # finished: not redone
+    assert "extract: Batch SAC teachers: already done" in result.output  # finished and marked: not redone
     assert "extract-batch_sac: going on from its checkpoint at" in result.output
     killed_when(run, ["distill", run], "distill")
     assert "distill" not in json.loads((run / "phases.json").read_text())

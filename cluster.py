@@ -1,0 +1,150 @@
+"""Where the groups of a per-MDP phase run: one after another in this process (``serial``), or as Ray
+tasks (``ray``) on a local Ray or on an existing cluster.
+
+The paper calls the per-MDP phases trivially parallel. A phase splits its MDPs into groups (each one
+batched model with a seed of its own), and each group becomes a ``Job``: a function of its arguments
+alone, which reads no file of the run folder and returns the files it made, ``{path in the run
+folder: bytes}``. The driver writes them, so a cluster needs no shared file system, and both engines
+give the same bytes: a job runs at the driver's torch thread count wherever it runs.
+
+Ray is an optional extra (``pip install -e ".[ray]"``), imported only by the ``ray`` engine.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+
+ENGINES = ("serial", "ray")
+
+
+class ClusterError(Exception):
+    """A group that failed, or an engine that cannot start: one line for the user."""
+
+
+@dataclass
+class Job:
+    """One group's share of a phase. ``work(progress, *args, **local())`` returns the files it made;
+    ``local()`` gives the keywords that only an in-process run can use (checkpoints in the run folder)."""
+
+    name: str
+    work: Callable[..., dict[str, bytes]]
+    args: tuple
+    key: str  # names the job's mark in the run folder
+    local: Callable[[], dict] = field(default=dict)
+
+
+@dataclass
+class RayOptions:
+    """``address``: an existing cluster's (else ``RAY_ADDRESS``, else a local Ray started here)."""
+
+    address: str | None = None
+    num_cpus: float = 1.0
+    num_gpus: float = 0.0
+    max_retries: int = 2
+
+
+def run_jobs(jobs: list[Job], engine: str, progress, on_done: Callable[[Job, dict[str, bytes]], None],
+             options: RayOptions | None = None) -> None:
+    """Run ``jobs``; ``on_done(job, files)`` as each finishes, in the driver's process."""
+    if engine == "serial":
+        for job in jobs:
+            on_done(job, job.work(progress, *job.args, **job.local()))
+    elif engine == "ray":
+        run_on_ray(jobs, progress, on_done, options or RayOptions())
+    else:
+        raise ClusterError(f"unknown engine {engine!r}; choose one of {', '.join(ENGINES)}")
+
+
+# --------------------------------------------------------------------------- Ray
+
+
+def ray_module():
+    try:
+        import ray
+    except ImportError:
+        raise ClusterError('--engine ray needs the optional extra: pip install -e ".[ray]"') from None
+    return ray
+
+
+def run_job(work: Callable[..., dict[str, bytes]], args: tuple, threads: int, progress) -> dict[str, bytes]:
+    """A job inside a Ray worker, at the driver's thread count (Ray sets a worker's to its CPUs)."""
+    torch.set_num_threads(threads)
+    return work(progress, *args)
+
+
+class QueueProgress:
+    """``pipeline.Progress`` inside a Ray task: every call goes to the driver through a Ray queue, where
+    ``relay`` replays it on the real display."""
+
+    def __init__(self, queue, job: int):
+        self.queue, self.job, self.bars = queue, job, 0
+
+    def bar(self, description: str, total: float) -> int:
+        self.bars += 1
+        self.queue.put_nowait(("bar", self.job, self.bars, description, total))
+        return self.bars
+
+    def update(self, bar: int, completed: float | None = None, status: str | None = None) -> None:
+        self.queue.put_nowait(("update", self.job, bar, completed, status))
+
+    def advance(self, bar: int) -> None:
+        self.queue.put_nowait(("advance", self.job, bar))
+
+    def note(self, text: str) -> None:
+        self.queue.put_nowait(("note", self.job, text))
+
+
+def relay(queue, progress, bars: dict[tuple[int, int], Any]) -> None:
+    """Replay the workers' progress calls queued so far on the driver's ``progress``."""
+    while not queue.empty():
+        kind, job, *rest = queue.get_nowait()
+        if kind == "bar":
+            bars[job, rest[0]] = progress.bar(*rest[1:])
+        elif kind == "update":
+            progress.update(bars[job, rest[0]], *rest[1:])
+        elif kind == "advance":
+            progress.advance(bars[job, rest[0]])
+        else:
+            progress.note(rest[0])
+
+
+def run_on_ray(jobs: list[Job], progress, on_done, options: RayOptions) -> None:
+    ray = ray_module()
+    from ray.util.queue import Queue
+
+    if not ray.is_initialized():
+        try:
+            ray.init(address=options.address, logging_level=logging.ERROR, log_to_driver=False,
+                     include_dashboard=False)
+        except (ConnectionError, RuntimeError, ValueError) as e:
+            raise ClusterError(f"Ray did not start ({str(e).splitlines()[0]})") from None
+    queue = Queue()
+    task = ray.remote(run_job).options(num_cpus=options.num_cpus, num_gpus=options.num_gpus,
+                                       max_retries=options.max_retries, retry_exceptions=True)
+    threads = torch.get_num_threads()
+    pending = {task.remote(job.work, job.args, threads, QueueProgress(queue, i)): job for i, job in enumerate(jobs)}
+    bars: dict[tuple[int, int], Any] = {}
+    try:
+        while pending:
+            ready, _ = ray.wait(list(pending), num_returns=1, timeout=0.25)
+            relay(queue, progress, bars)
+            for ref in ready:
+                job = pending.pop(ref)
+                try:
+                    files = ray.get(ref)
+                except ray.exceptions.RayError as e:
+                    cause = getattr(e, "cause", None) or e
+                    reason = str(cause).strip().splitlines()[-1] if str(cause).strip() else type(cause).__name__
+                    raise ClusterError(f"{job.name} failed on Ray after {options.max_retries} retries: "
+                                       f"{reason}") from None
+                relay(queue, progress, bars)
+                on_done(job, files)
+    finally:
+        for ref in pending:
+            ray.cancel(ref, force=True)
+        ray.kill(queue.actor)

@@ -1,0 +1,145 @@
+"""--groups and --engine: the per-MDP phases in groups of MDPs, run here one after another or as Ray
+tasks, with the same bytes either way (pipeline.py, cluster.py)."""
+
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+from helpers import ROOT, assert_bad_input, invoke
+
+import bcq
+import pipeline
+import sac
+
+OUTPUTS = ["buffers/task_00.npz", "buffers/task_02.npz", "curves/task_02.csv", "teachers/teachers.safetensors",
+           "baselines/batch_sac.safetensors", "model/time.safetensors", "eval/results.json"]
+
+
+def test_groups_are_contiguous_and_differ_in_size_by_one_at_most():
+    assert pipeline.group_indices(5, 2) == [[0, 1, 2], [3, 4]]
+    assert pipeline.group_indices(3, 3) == [[0], [1], [2]]
+    assert pipeline.group_indices(2, 4) == [[0], [1]]  # never an empty group
+    assert pipeline.group_indices(29, 1) == [list(range(29))]
+
+
+def test_merged_agents_act_as_the_groups_they_came_from():
+    torch.manual_seed(0)
+    bound = np.full(2, 1.5, dtype=np.float32)
+    cfg = sac.SACConfig(hidden=8)
+    parts = [sac.SAC(k, 4, 2, -bound, bound, cfg) for k in (2, 1)]
+    full = pipeline.merge_agents(parts)
+    obs, actions = torch.randn(3, 5, 4), torch.rand(3, 5, 2)
+    np.testing.assert_array_equal(full.critic(obs, actions).detach(),
+                                  torch.cat([parts[0].critic(obs[:2], actions[:2]),
+                                             parts[1].critic(obs[2:], actions[2:])], 1).detach())
+    np.testing.assert_array_equal(full.actor(obs)[0].detach(),
+                                  torch.cat([parts[0].actor(obs[:2])[0], parts[1].actor(obs[2:])[0]]).detach())
+    np.testing.assert_array_equal(full.actor.action_scale, parts[0].actor.action_scale)  # shared by all agents
+    parts = [bcq.BCQ(k, 4, 2, 1.0, bcq.BCQConfig(hidden1=8, hidden2=8, vae_hidden=8)) for k in (1, 2)]
+    full = pipeline.merge_agents(parts)
+    np.testing.assert_array_equal(full.critic(obs, actions).detach(),
+                                  torch.cat([parts[0].critic(obs[:1], actions[:1]),
+                                             parts[1].critic(obs[1:], actions[1:])], 1).detach())
+    np.testing.assert_array_equal(full.perturbation(obs, actions).detach(),
+                                  torch.cat([parts[0].perturbation(obs[:1], actions[:1]),
+                                             parts[1].perturbation(obs[1:], actions[1:])]).detach())
+
+
+@pytest.fixture(scope="module")
+def grouped(tmp_path_factory):
+    """The toy in 2 groups, serial: 2 MDPs and 1."""
+    out = tmp_path_factory.mktemp("groups") / "serial"
+    result = invoke("run", "point", "--preset", "smoke", "--groups", "2", "--no-oracle", "--out", out)
+    assert result.exit_code == 0, result.output
+    return out
+
+
+def test_groups_have_seeds_of_their_own_and_leave_one_batched_file(grouped, tmp_path):
+    config = json.loads((grouped / "config.json").read_text())
+    assert config["groups"] == 2 and config["group_seed_stride"] == pipeline.GROUP_SEED_STRIDE
+    assert not (grouped / "groups").exists()  # the groups' marks and files are gone once merged
+    teachers = sac.load_agent(grouped / "teachers" / "teachers.safetensors")
+    assert teachers.k == 3
+    # one group is the run without groups; two groups are two models with seeds of their own
+    one = tmp_path / "one"
+    assert invoke("collect", "point", "--preset", "smoke", "--out", one).exit_code == 0
+    first, second = (sac.load_batch(path / "buffers" / "task_00.npz") for path in (one, grouped))
+    assert not np.array_equal(first["actions"], second["actions"])
+    assert_bad_input(invoke("collect", "point", "--preset", "smoke", "--groups", "4", "--out", tmp_path / "x"),
+                     "--groups must be in [1, 3]")
+    assert_bad_input(invoke("run", "point", "--preset", "smoke", "--groups", "3", "--out", grouped),
+                     "holds another run")
+
+
+def test_a_grouped_collect_killed_between_groups_goes_on_with_the_missing_ones(grouped, tmp_path):
+    run = tmp_path / "killed"
+    process = subprocess.Popen([sys.executable, str(ROOT / "cli.py"), "collect", "point", "--preset", "smoke",
+                                "--groups", "2", "--out", str(run), "--checkpoint-every", "100000"],
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    mark = run / "groups" / "collect_g00.json"
+    while not mark.exists() and process.poll() is None:
+        time.sleep(0.002)
+    process.send_signal(signal.SIGKILL)
+    assert process.wait() == -signal.SIGKILL, "the command ended before its first group did"
+    result = invoke("collect", "point", "--preset", "smoke", "--groups", "2", "--out", run)
+    assert result.exit_code == 0, result.output
+    assert "collect (SAC) group 1/2: already done" in result.output
+    for name in OUTPUTS[:3]:
+        assert (run / name).read_bytes() == (grouped / name).read_bytes(), name
+
+
+@pytest.fixture(scope="module")
+def ray_started():
+    ray = pytest.importorskip("ray")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield ray
+    ray.shutdown()
+
+
+def test_ray_gives_the_bytes_of_the_serial_engine(grouped, ray_started, tmp_path):
+    run = tmp_path / "ray"
+    result = invoke("run", "point", "--preset", "smoke", "--groups", "2", "--no-oracle", "--engine", "ray",
+                    "--out", run)
+    assert result.exit_code == 0, result.output
+    assert "collect (SAC) group 2/2" in result.output  # each group's progress, relayed from its task
+    for name in OUTPUTS:
+        assert (run / name).read_bytes() == (grouped / name).read_bytes(), name
+
+
+def test_halfcheetah_groups_on_ray_equal_serial_with_bcq_teachers_and_the_oracle(ray_started, tmp_path):
+    runs = {}
+    for engine in ("serial", "ray"):
+        runs[engine] = tmp_path / engine
+        result = invoke("run", "halfcheetah", "--mdps", "4", "--preset", "smoke", "--groups", "2", "--engine", engine,
+                        "--out", runs[engine])
+        assert result.exit_code == 0, result.output
+    for name in ["buffers/task_03.npz", "teachers/teachers.safetensors", "baselines/bcq_merged.safetensors",
+                 "oracle/oracle.safetensors", "curves/oracle.csv", "model/time.safetensors", "eval/results.json"]:
+        assert (runs["ray"] / name).read_bytes() == (runs["serial"] / name).read_bytes(), name
+    assert bcq.load_agent(runs["ray"] / "teachers" / "teachers.safetensors").k == 4
+    assert sac.load_agent(runs["ray"] / "oracle" / "oracle.safetensors").k == 3
+
+
+def test_a_group_that_fails_on_ray_is_one_line_naming_it(ray_started, tmp_path):
+    # the test suite's own env module is not importable in Ray's workers: every try of the task fails
+    result = invoke("collect", "--env-id", "user_env:Drift-v0", "--task-kwarg", "drift", "--tasks", "0,0.1",
+                    "--preset", "smoke", "--groups", "2", "--engine", "ray", "--ray-retries", "1",
+                    "--out", tmp_path / "run")
+    errors = [line for line in result.output.splitlines() if line.startswith("error:")]
+    assert result.exit_code == 2 and len(errors) == 1, result.output
+    assert "group" in errors[0] and "failed on Ray after 1 retries" in errors[0] and "user_env" in errors[0]
+    assert not (tmp_path / "run" / "phases.json").exists()
+
+
+def test_without_ray_the_engine_says_how_to_install_it(monkeypatch, tmp_path):
+    monkeypatch.setitem(sys.modules, "ray", None)
+    assert_bad_input(invoke("collect", "point", "--preset", "smoke", "--groups", "2", "--engine", "ray",
+                            "--out", tmp_path / "run"), 'pip install -e ".[ray]"')
+    assert_bad_input(invoke("collect", "point", "--preset", "smoke", "--engine", "spark", "--out", tmp_path / "r2"),
+                     "unknown engine 'spark'")
+    assert not (tmp_path / "r2").exists()
