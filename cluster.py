@@ -40,12 +40,14 @@ class Job:
 
 @dataclass
 class RayOptions:
-    """``address``: an existing cluster's (else ``RAY_ADDRESS``, else a local Ray started here)."""
+    """``address``: an existing cluster's (else ``RAY_ADDRESS``, else a local Ray started here);
+    ``threads``: each task's torch threads (else the driver's, which gives the serial engine's bytes)."""
 
     address: str | None = None
     num_cpus: float = 1.0
     num_gpus: float = 0.0
     max_retries: int = 2
+    threads: int | None = None
 
 
 def run_jobs(jobs: list[Job], engine: str, progress, on_done: Callable[[Job, dict[str, bytes]], None],
@@ -126,7 +128,7 @@ def run_on_ray(jobs: list[Job], progress, on_done, options: RayOptions) -> None:
     queue = Queue()
     task = ray.remote(run_job).options(num_cpus=options.num_cpus, num_gpus=options.num_gpus,
                                        max_retries=options.max_retries, retry_exceptions=True)
-    threads = torch.get_num_threads()
+    threads = options.threads or torch.get_num_threads()
     pending = {task.remote(job.work, job.args, threads, QueueProgress(queue, i)): job for i, job in enumerate(jobs)}
     bars: dict[tuple[int, int], Any] = {}
     try:

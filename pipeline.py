@@ -819,8 +819,8 @@ def group_indices(n: int, groups: int) -> list[list[int]]:
 def group_jobs(run: Run, progress: Progress, key: str, description: str, n: int, total: int,
                make_args: Callable[[int, list[int], str], tuple], work) -> list[cluster.Job]:
     """One job per group of ``n`` items: ``work(progress, *make_args(g, indices, shown))``, where
-    ``shown`` is the group's description. In-process, a group also gets checkpoints in the run folder
-    every ``total / 20`` steps at most, named ``key`` (one group: as runs without groups had them)
+    ``shown`` is the group's description. In-process, a group also keeps checkpoints of its training
+    (``total`` steps) in the run folder, named ``key`` (one group: as runs without groups had them)
     or ``key-gXX``."""
     parts = group_indices(n, run.config.get("groups", 1))
     jobs = []
