@@ -357,12 +357,13 @@ def import_data(
                                    "the keyword of their env spec that the MDPs differ in"),
     no_env: bool = typer.Option(False, "--no-env", help="Minari datasets with no env to roll out in: train on them "
                                 "and measure offline (fidelity to the teachers, embedding probe)"),
+    groups: int = GROUPS,
 ) -> None:
     """Phase 0 from existing data: a run folder whose batches are imported, not collected."""
     with one_line_errors():
         with RichProgress() as progress:
             folder = data.import_run(sources, out, preset, seed, device, precision, root, progress, env_id,
-                                     task_kwarg, no_env)
+                                     task_kwarg, no_env, groups)
         announce(folder)
     config = folder.config
     tasks = ", ".join(f"{t:.4g}" for t in config["train_tasks"])

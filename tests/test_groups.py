@@ -74,6 +74,14 @@ def test_groups_have_seeds_of_their_own_and_leave_one_batched_file(grouped, tmp_
                      "--groups must be in [1, 3]")
     assert_bad_input(invoke("run", "point", "--preset", "smoke", "--groups", "3", "--out", grouped),
                      "holds another run")
+    # an import takes groups too: they train its teachers
+    (tmp_path / "own").mkdir()
+    sac.save_batch(tmp_path / "own" / "task_00.npz", first)
+    sac.save_batch(tmp_path / "own" / "task_01.npz", second)
+    (tmp_path / "own" / "tasks.json").write_text(json.dumps(
+        {"family": "point", "parameter": "goal_angle", "files": {"task_00.npz": 0.0, "task_01.npz": 1.0}}))
+    assert invoke("import", tmp_path / "own", "--groups", "2", "--out", tmp_path / "imported").exit_code == 0
+    assert json.loads((tmp_path / "imported" / "config.json").read_text())["groups"] == 2
 
 
 def test_a_grouped_collect_killed_between_groups_goes_on_with_the_missing_ones(grouped, tmp_path):
