@@ -242,9 +242,12 @@ def test_sizes_no_one_means_are_refused_before_anything_is_allocated(smoke_run, 
 
 
 def test_ctrl_c_is_one_line_that_says_how_to_go_on(tmp_path):
+    # A job started in the background by a non-interactive shell (as CI may start the suite)
+    # inherits SIGINT ignored, so Python would install no handler; a terminal gives the default.
     process = subprocess.Popen([sys.executable, str(ROOT / "cli.py"), "collect", "point", "--preset", "smoke",
                                 "--out", str(tmp_path / "run"), "--checkpoint-every", "0"],
-                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     while not (tmp_path / "run" / "checkpoints").exists() and process.poll() is None:
         time.sleep(0.002)
     process.send_signal(signal.SIGINT)
