@@ -499,18 +499,32 @@ def fidelity_table(run: Path) -> Table | None:
     return table
 
 
+def failure_split(returns: list[float], random: list[float], teacher: list[float]) -> tuple[float, float | None]:
+    """(share of tasks whose return is below halfway from the random policy's to the teacher's,
+    mean teacher-normalized score of the other tasks). On halfcheetah an episode either runs or
+    stalls near velocity 0, and a mean over tasks does not say which of the two a loss is made of."""
+    failed = [r < (low + high) / 2 for r, low, high in zip(returns, random, teacher)]
+    kept = [normalized_score(r, low, high) for r, low, high, f in zip(returns, random, teacher, failed) if not f]
+    kept = [score for score in kept if score is not None]
+    return float(np.mean(failed)), float(np.mean(kept)) if kept else None
+
+
 def diagnosis_table(run: Path) -> Table | None:
     """Which part of tiMe loses the return: rollouts on the train tasks with parts swapped."""
     diagnosis = load_json(run, "eval/diagnosis.json")
     if diagnosis is None:
         return None
     table = Table(title=f"diagnosis on the {len(diagnosis['tasks'])} train tasks: {run.name}", box=box.SIMPLE_HEAD,
-                  caption="vs teacher = (R - R_random) / (R_teacher - R_random) per task, then the mean")
+                  caption="vs teacher = (R - R_random) / (R_teacher - R_random) per task, then the mean; failed: "
+                          "share of tasks below halfway from R_random to R_teacher; the rest: vs teacher on the others")
     for column in ("policy", "candidates from", "ranked by", "embedding", "train return", "vs teacher",
-                   "velocity"):
+                   "failed", "the rest", "velocity"):
         table.add_column(column, justify="left" if column in ("policy", "candidates from", "ranked by",
                                                               "embedding") else "right")
+    by_policy = {row["policy"]: row["returns"] for row in diagnosis["rows"]}
     for row in diagnosis["rows"]:
+        failed, rest = failure_split(row["returns"], by_policy["random"], by_policy["teacher"])
         table.add_row(row["policy"], row["proposer"], row["ranker"], row["embedding"], f"{row['return_mean']:.1f}",
-                      f"{row['vs_teacher']:.2f}", f"{row['mean_velocity']:.2f}" if "mean_velocity" in row else "")
+                      f"{row['vs_teacher']:.2f}", f"{failed:.2f}", "" if rest is None else f"{rest:.2f}",
+                      f"{row['mean_velocity']:.2f}" if "mean_velocity" in row else "")
     return table

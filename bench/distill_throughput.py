@@ -9,7 +9,9 @@ for halfcheetah) and the default preset's ``distill`` settings. Each implementat
 figure is the median of the steady-state rate that ``train`` reports (updates / seconds since its
 loop began) and, separately, the set-up time before the loop (normalization statistics and, where
 the tree has them, precomputed teacher values). The loss terms averaged over the last 500 updates
-are printed for both, so a speed-up that changed the arithmetic shows.
+are printed for both, so a speed-up that changed the arithmetic shows. The profile also gives the
+matrix products' share of a whole update (torch.profiler's self CPU time): at a fixed precision
+no change outside the products can speed an update up by more than 1 / that share.
 
 The baseline is ``tiMe.py`` as of ``--baseline`` (a git revision), loaded as its own module next to
 this tree's ``bcq.py`` and ``sac.py``.
@@ -43,6 +45,7 @@ import pipeline  # noqa: E402
 import sac  # noqa: E402
 import tiMe  # noqa: E402
 
+MATMULS = ("aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm")
 SIZES = {"point": dict(k=3, n=5_000, obs=2, act=2), "halfcheetah": dict(k=29, n=60_000, obs=17, act=6)}
 
 
@@ -165,6 +168,14 @@ def profile_update(family: str, precision: str, repeats: int = 50) -> dict[str, 
 
     out["Adam step"] = clock(adam)
     out["whole update"] = clock(whole_step)
+    # The matrix products' share of the whole update bounds what removing everything else can win.
+    with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as profiler:
+        for _ in range(repeats):
+            whole_step()
+    operators = profiler.key_averages()
+    matmul_us = sum(e.self_cpu_time_total for e in operators if e.key in MATMULS)
+    out["matrix products per update"] = matmul_us / 1e3 / repeats
+    out["matrix products' share of the update"] = matmul_us / sum(e.self_cpu_time_total for e in operators)
     return {k: round(v, 3) for k, v in out.items()}
 
 

@@ -108,3 +108,20 @@ def test_every_task_in_the_train_span_is_scored_against_the_interpolated_teacher
     assert get[("tiMe", 0.25)]["vs_teachers"] == pytest.approx(140 / 170)  # teachers -40 at 0 and 1, random -210
     assert get[("batch_sac", 1.5)]["vs_teachers"] == pytest.approx(50 / 160)
     assert report.split_mean([get[("tiMe", t)] for t in TRAIN], "train") == pytest.approx(0.9)
+
+
+def test_failure_split_separates_stalled_tasks_from_the_rest(tmp_path):
+    # teacher -40, random -240 on each task: halfway is -140
+    failed, rest = report.failure_split([-60.0, -200.0, -40.0, -141.0], [-240.0] * 4, [-40.0] * 4)
+    assert failed == 0.5 and rest == pytest.approx((0.9 + 1.0) / 2)
+    assert report.failure_split([-200.0], [-240.0], [-40.0]) == (1.0, None)
+    run = fabricated_run(tmp_path / "run")
+    rows = [{"policy": policy, "proposer": "", "ranker": "", "embedding": "", "return_mean": float(np.mean(r)),
+             "vs_teacher": 0.0, "returns": r}
+            for policy, r in (("teacher", [-40.0, -40.0, -40.0]), ("tiMe as tested", [-200.0, -60.0, -40.0]),
+                              ("random", [-240.0, -240.0, -240.0]))]
+    (run / "eval" / "diagnosis.json").write_text(json.dumps({"tasks": TRAIN, "episodes": 2, "rows": rows}))
+    result = invoke("report", run)
+    assert result.exit_code == 0, result.output
+    tested = next(line for line in result.output.splitlines() if line.strip().startswith("tiMe as tested"))
+    assert tested.split()[-2:] == ["0.33", "0.95"]
