@@ -100,8 +100,12 @@ TOY_DISTILL = dict(lr=1e-3, cosine_decay=True, batch_per_task=128, empty_context
 # tested 0.75 -> 0.88; BENCHMARKS.md, "halfcheetah-29 under the new default"). Its SAC and BCQ updates
 # run in bf16 where the hardware has bf16 matrix units (``--precision auto``): fp32 would not fit the
 # 90 minutes. The oracle always gets the collect phase's budget.
+# Acting, tiMe ranks 100 of G_S's proposals per step instead of BCQ's 10: in the middle of the
+# velocity interval G_S only sometimes proposes actions that run, and with 10 the cheetah stood on
+# 0.17 / 0.17 / 0.10 of the train tasks of seeds 0-2, with 100 on 0.10 / 0.07 / 0.10 (tiMe vs its
+# teachers on the train tasks 0.90 -> 0.94; `bench/candidates.py`, BENCHMARKS.md).
 HALFCHEETAH_DISTILL = dict(ranking_loss=True, updates=20_000, batch_per_task=16, lr=1e-3, cosine_decay=True,
-                           generator_width=512)
+                           generator_width=512, act_candidates=100)
 # The thermostat (4 observations, 1 action, 96-step days) under 10 minutes on a 2-core CPU: SAC 64
 # wide, 8k env steps per building (83 days: its episodes are short and its optimum is almost a
 # function of the current observation), half an update per step; BCQ teachers 64 wide (VAE 64)
