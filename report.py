@@ -500,13 +500,16 @@ def fidelity_table(run: Path) -> Table | None:
 
 
 def failure_split(returns: list[float], random: list[float], teacher: list[float]) -> tuple[float, float | None]:
-    """(share of tasks whose return is below halfway from the random policy's to the teacher's,
-    mean teacher-normalized score of the other tasks). On halfcheetah an episode either runs or
-    stalls near velocity 0, and a mean over tasks does not say which of the two a loss is made of."""
-    failed = [r < (low + high) / 2 for r, low, high in zip(returns, random, teacher)]
-    kept = [normalized_score(r, low, high) for r, low, high, f in zip(returns, random, teacher, failed) if not f]
-    kept = [score for score in kept if score is not None]
-    return float(np.mean(failed)), float(np.mean(kept)) if kept else None
+    """(share of returns below halfway from the random policy's to the teacher's, mean
+    teacher-normalized score of the others). On halfcheetah an episode either runs or stalls near
+    velocity 0, and a mean over tasks does not say which of the two a loss is made of."""
+    failed, kept = 0, []
+    for r, low, high in zip(returns, random, teacher):
+        if r < (low + high) / 2:
+            failed += 1
+        elif (score := normalized_score(r, low, high)) is not None:
+            kept.append(score)
+    return failed / len(returns), float(np.mean(kept)) if kept else None
 
 
 def diagnosis_table(run: Path) -> Table | None:

@@ -14,7 +14,6 @@ a test task. Reads the run folders, writes nothing.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -38,7 +37,7 @@ def main() -> None:
         config, tasks, seed = run.config, run.config["train_tasks"], run.seed("evaluate")
         model = run.weights("model", "model/time.safetensors", tiMe.load_model)
         means: dict[str, dict[float, float]] = {}
-        for row in json.loads((path / "eval" / "results.json").read_text()):
+        for row in report.load_results(path):
             if row["split"] == "train":
                 means.setdefault(row["method"], {})[row["task"]] = row["return_mean"]
         teacher = [means["teacher"][t] for t in tasks]

@@ -13,7 +13,6 @@ applies to the diagnosis's per-task means). Reads the run folders, writes nothin
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -29,7 +28,7 @@ def main() -> None:
     args = parser.parse_args()
     for run in args.runs:
         episodes: dict[str, dict[float, list[float]]] = {}
-        for row in json.loads((run / "eval" / "results.json").read_text()):
+        for row in report.load_results(run):
             if row["split"] == "train":
                 episodes.setdefault(row["method"], {})[row["task"]] = row["returns"]
         tasks = sorted(episodes["teacher"])
