@@ -84,6 +84,13 @@ PAPER_TIME["halfcheetah-mass"] = PAPER_TIME["halfcheetah"]
 # higher, cosine-annealed learning rate fits Q_S to the precision random shooting needs, and a
 # tenth of the samples with an empty context teach Q_S the zero embedding that opens each episode.
 TOY_DISTILL = dict(lr=1e-3, cosine_decay=True, batch_per_task=128, empty_context_fraction=0.1)
+# The toy's `default` departs further, to run in about three minutes on a 2-core CPU: E (1x64, output
+# 32) and P (1x64) instead of 1x256 (output 256) each, a low-capacity predictor as the paper's own
+# hopper sizes are, and 20k updates instead of 40k. E and P only shape the embedding, yet held 62% of
+# an update's arithmetic. Seed 0, same data and teachers (BENCHMARKS.md, "The toy in three minutes"):
+# distill 365 -> 100 s (one thread), tiMe as tested 0.94 -> 0.93 of its teachers, Q_S's pick among 100
+# random actions loses 0.020 -> 0.023 spreads of Q_j.
+TOY_DEFAULT_DISTILL = dict(TOY_DISTILL, state_action_width=64, state_action_dim=32, model_width=64, updates=20_000)
 # Departures of the MuJoCo `default` presets from appendix B, all to fit 90 minutes on a 2-core CPU
 # (BENCHMARKS.md has the measured wall times): SAC hidden 128 instead of 256 and 0.5 updates per env
 # step instead of 1; 40k env steps per MDP on hopper instead of 1M (halfcheetah keeps the paper's
@@ -143,7 +150,7 @@ PRESETS: dict[str, dict[str, dict]] = {
             collect=dict(total_steps=5_000, learning_starts=1_000, hidden=64, batch_size=128, eval_every=500),
             teacher_kind="batch_sac", teacher=dict(hidden=64, batch_size=128), teacher_updates=10_000,
             batch_sac=dict(hidden=64, batch_size=128), batch_sac_updates=10_000,
-            distill=dict(TOY_DISTILL, updates=40_000), episodes=5),
+            distill=TOY_DEFAULT_DISTILL, episodes=5),
         "hopper": dict(
             collect=dict(total_steps=40_000, learning_starts=5_000, hidden=128, update_ratio=0.5,
                          eval_every=5_000),
@@ -814,6 +821,10 @@ def save(name: str, network: torch.nn.Module, save_file, path: Path) -> None:
 # batched file of all K that the later phases read.
 
 
+# The collect phase's SAC agents, all K in one batched file.
+COLLECTED_SAC = "collect/sac.safetensors"
+
+
 def group_indices(n: int, groups: int) -> list[list[int]]:
     """``n`` MDPs (or test tasks) in ``groups`` contiguous groups whose sizes differ by at most one;
     fewer groups where ``n`` is smaller."""
@@ -866,28 +877,44 @@ def group_seed(run: Run, name: str, group: int) -> int:
     return run.seed(name) + run.config.get("group_seed_stride", GROUP_SEED_STRIDE) * group
 
 
+def batched_like(agent: torch.nn.Module, k: int) -> torch.nn.Module:
+    """A fresh batched agent of ``agent``'s kind, sizes and config with ``k`` agents."""
+    if isinstance(agent, bcq.BCQ):
+        return bcq.BCQ(k, agent.obs_dim, agent.act_dim, agent.max_action, agent.config)
+    scale, bias = agent.actor.action_scale.cpu().numpy(), agent.actor.action_bias.cpu().numpy()
+    return sac.SAC(k, agent.obs_dim, agent.act_dim, bias - scale, bias + scale, agent.config)
+
+
+def per_agent(tensor: torch.Tensor, k: int) -> torch.Tensor:
+    """A batched agent's tensor as [members, k, ...]: one of K rows (agent k at row k) as [1, K, ...],
+    one of 2K (the twin critics, member q * K + k) as [2, K, ...]."""
+    return tensor.view(-1, k, *tensor.shape[1:])
+
+
 def merge_agents(parts: list[torch.nn.Module]) -> torch.nn.Module:
-    """The groups' batched agents (SAC or BCQ, in group order) as one batched agent of all K: a tensor
-    whose first dimension is K holds the groups' tensors one after another; one of 2K (the twin
-    critics, member q * K + k) does so per critic; any other tensor is shared by all agents."""
-    first, k = parts[0], sum(part.k for part in parts)
-    if isinstance(first, bcq.BCQ):
-        full = bcq.BCQ(k, first.obs_dim, first.act_dim, first.max_action, first.config)
-    else:
-        scale, bias = first.actor.action_scale.cpu().numpy(), first.actor.action_bias.cpu().numpy()
-        full = sac.SAC(k, first.obs_dim, first.act_dim, bias - scale, bias + scale, first.config)
+    """The groups' batched agents (SAC or BCQ, in group order) as one batched agent of all K; a tensor
+    that does not grow with K is shared by all agents."""
+    full = batched_like(parts[0], sum(part.k for part in parts))
     merged = {}
     for name, target in full.state_dict().items():
         tensors = [part.state_dict()[name].cpu() for part in parts]
-        if target.shape == tensors[0].shape:
-            merged[name] = tensors[0]
-        elif target.shape[0] == k:
-            merged[name] = torch.cat(tensors)
-        else:
-            merged[name] = torch.cat([t.view(2, part.k, *t.shape[1:]) for t, part in zip(tensors, parts)], 1
-                                     ).view(target.shape)
+        merged[name] = (tensors[0] if target.shape == tensors[0].shape else
+                        torch.cat([per_agent(t, part.k) for t, part in zip(tensors, parts)], 1).view(target.shape))
     full.load_state_dict(merged)
     return full
+
+
+def select_agents(agent: torch.nn.Module, rows: list[int]) -> torch.nn.Module:
+    """Agents ``rows`` of a batched agent, in that order, as a batched agent of their own."""
+    chosen = batched_like(agent, len(rows))
+    wider = batched_like(agent, agent.k + 1).state_dict()  # the tensors that grow with K are per agent
+    state = {}
+    for name, tensor in agent.state_dict().items():
+        tensor = tensor.cpu()
+        state[name] = (tensor if wider[name].shape == tensor.shape else
+                       per_agent(tensor, agent.k)[:, rows].reshape(-1, *tensor.shape[1:]))
+    chosen.load_state_dict(state)
+    return chosen
 
 
 def merge_group_files(run: Run, paths: list[str], load, save_file, out: str) -> None:
@@ -920,12 +947,13 @@ def json_bytes(data) -> bytes:
 
 
 def collect_work(progress: Progress, description: str, env_id: str, parameter: str, tasks: list[float],
-                 indices: list[int], settings: dict, seed: int, device: str, run_seed: int, checkpoint=None,
-                 resume=None) -> dict[str, bytes]:
-    """One group of the collect phase: its MDPs' batches, their records and SAC's eval curves."""
-    _, buffer, curve = online_sac(progress, description, env_id, parameter, tasks, settings, seed, device, True,
-                                  checkpoint, resume)
-    files = {}
+                 indices: list[int], settings: dict, seed: int, device: str, run_seed: int, out: str,
+                 checkpoint=None, resume=None) -> dict[str, bytes]:
+    """One group of the collect phase: its MDPs' batches, their records, SAC's eval curves and its
+    agents' weights (``out``)."""
+    agent, buffer, curve = online_sac(progress, description, env_id, parameter, tasks, settings, seed, device,
+                                      True, checkpoint, resume)
+    files = {out: sac.agent_bytes(agent)}
     for j, (k, task) in enumerate(zip(indices, tasks)):
         batch = buffer.to_numpy(j)
         files[f"buffers/task_{k:02d}.npz"] = sac.batch_bytes(batch)
@@ -939,15 +967,22 @@ def collect_work(progress: Progress, description: str, env_id: str, parameter: s
 
 @phase("collect", note="collect: already done in {run}")
 def collect(run: Run, progress: Progress) -> None:
-    """Phase 0: online SAC on every train MDP; each replay buffer becomes that MDP's batch."""
+    """Phase 0: online SAC on every train MDP; each replay buffer becomes that MDP's batch. The SAC
+    agents are kept too (collect/sac.safetensors): where a test task is a train task, they are its
+    oracle."""
     config = run.config
     tasks = config["train_tasks"]
-    run_groups(run, progress, group_jobs(
+    whole = len(group_indices(len(tasks), config.get("groups", 1))) == 1
+    out = lambda g: COLLECTED_SAC if whole else f"groups/collect_g{g:02d}.safetensors"  # noqa: E731
+    jobs = group_jobs(
         run, progress, "collect", "collect (SAC)", len(tasks), config["phases"]["collect"]["total_steps"],
         lambda g, indices, shown: (shown, config["env_id"], config["parameter"], [tasks[k] for k in indices], indices,
-                               config["phases"]["collect"], group_seed(run, "collect", g), config["device"],
-                               config["seed"]),
-        collect_work))
+                                   config["phases"]["collect"], group_seed(run, "collect", g), config["device"],
+                                   config["seed"], out(g)),
+        collect_work)
+    run_groups(run, progress, jobs)
+    if not whole:
+        merge_group_files(run, [out(g) for g in range(len(jobs))], sac.load_agent, sac.save_agent, COLLECTED_SAC)
 
 
 def train_batch_sac(progress: Progress, description: str, batches, settings: dict, max_action: float, seed: int,
@@ -1087,12 +1122,25 @@ def oracle_work(progress: Progress, description: str, env_id: str, parameter: st
 @phase("oracle")
 def oracle(run: Run, progress: Progress) -> None:
     """The paper's comparison: SAC trained online from scratch on each test task, with the per-MDP
-    budget of the collect phase. It is the normalized score's reference and never trains tiMe."""
+    budget of the collect phase. It is the normalized score's reference and never trains tiMe. Where
+    every test task is a train task (the toy), the collect phase already did exactly that training:
+    its agents are the oracle."""
     if run.offline:
         progress.note(NO_ENV.format(phase="oracle"))
         return
     config = run.config
     tasks = config["test_tasks"]
+    rows = [next((j for j, train in enumerate(config["train_tasks"]) if np.isclose(task, train)), None)
+            for task in tasks]
+    if None not in rows and (run.path / COLLECTED_SAC).exists():
+        save("oracle", select_agents(checked(sac.load_agent, run.path / COLLECTED_SAC), rows), sac.save_agent,
+             run.folder("oracle") / "oracle.safetensors")
+        curve = lambda j: np.loadtxt(run.path / f"curves/task_{j:02d}.csv", delimiter=",", skiprows=1, ndmin=2)  # noqa: E731
+        run.write("curves/oracle.csv", "env_steps,task,eval_return\n" + "".join(
+            f"{int(step)},{task:.6g},{value:.6g}\n" for task, j in zip(tasks, rows)
+            for step, value in checked(curve, j)))
+        progress.note("oracle: every test task is a train task, so the oracle is the collect phase's SAC on it")
+        return
     whole = len(group_indices(len(tasks), config.get("groups", 1))) == 1
     files = lambda g: (("oracle/oracle.safetensors", "curves/oracle.csv") if whole  # noqa: E731
                        else (f"groups/oracle_g{g:02d}.safetensors", f"groups/oracle_g{g:02d}.csv"))

@@ -50,6 +50,22 @@ def test_merged_agents_act_as_the_groups_they_came_from():
                                              parts[1].perturbation(obs[1:], actions[1:])]).detach())
 
 
+def test_selected_agents_act_as_the_rows_they_came_from():
+    torch.manual_seed(0)
+    bound = np.full(2, 1.5, dtype=np.float32)
+    # as many rows as the agent has, permuted: every per-agent tensor keeps its shape
+    agent, rows = sac.SAC(3, 4, 2, -bound, bound, sac.SACConfig(hidden=8)), [2, 0, 1]
+    chosen = pipeline.select_agents(agent, rows)
+    obs, actions = torch.randn(3, 5, 4), torch.rand(3, 5, 2)
+    np.testing.assert_array_equal(chosen.critic(obs, actions).detach(), agent.critic(obs[[1, 2, 0]], actions[[1, 2, 0]])
+                                  [:, rows].detach())
+    np.testing.assert_array_equal(chosen.actor(obs)[0].detach(), agent.actor(obs[[1, 2, 0]])[0][rows].detach())
+    one = pipeline.select_agents(agent, [1])
+    assert one.k == 1
+    np.testing.assert_array_equal(one.critic_target(obs[1:2], actions[1:2]).detach(),
+                                  agent.critic_target(obs, actions)[:, 1:2].detach())
+
+
 @pytest.fixture(scope="module")
 def grouped(tmp_path_factory):
     """The toy in 2 groups, serial: 2 MDPs and 1."""

@@ -31,6 +31,13 @@ def test_run_point_smoke_writes_every_output(smoke_run):
         [0, np.pi / 4, np.pi / 2, 3 * np.pi / 4, np.pi])
     assert {r["split"] for r in records if r["task"] in (np.pi / 4, 3 * np.pi / 4)} == {"sweep"}
     assert sorted(r["task"] for r in records if r["method"] == "oracle") == pytest.approx([0, np.pi / 2, np.pi])
+    # the toy's test tasks are its train tasks: the collect phase's SAC on them is the oracle
+    assert (smoke_run / "oracle" / "oracle.safetensors").read_bytes() == (
+        smoke_run / "collect" / "sac.safetensors").read_bytes()
+    collect_curve = (smoke_run / "curves" / "task_02.csv").read_text().splitlines()[1:]
+    assert [line for line in (smoke_run / "curves" / "oracle.csv").read_text().splitlines()[1:]
+            if line.split(",")[1] == f"{np.pi:.6g}"] == [f"{step},{np.pi:.6g},{value}" for step, value in
+                                                          (line.split(",") for line in collect_curve)]
     assert all("value_estimate" in r for r in records if r["method"] == "batch_sac")
     for name in ("returns", "trajectories", "batch_sac_value", "sac_curves", "oracle_curves", "embedding",
                  "distill_losses"):
