@@ -371,28 +371,44 @@ def plot_parameter_sweep(run: Path, out: Path) -> Path | None:
     return save(fig, out / "parameter_sweep.png")
 
 
-def plot_embedding(run: Path, out: Path) -> Path | None:
-    """The inferred MDP embedding's first principal component against the true task parameter:
-    mean and std over the steps of tiMe's evaluation episodes."""
+def embedding_pc1(run: Path) -> dict | None:
+    """The inferred MDP embedding's first principal component over tiMe's evaluation steps, per
+    evaluated task in order of the task value: its mean and std, whether the task is a train task,
+    the share of variance it explains, and whether its mean is strictly monotone in the task value
+    (the sign of PC1 is arbitrary; unseen tasks included)."""
     data = load_eval_arrays(run, "embeddings", ("tasks", "task_index", "embeddings"))
     if not data or len(data["embeddings"]) < 2:
         return None
     centred = data["embeddings"] - data["embeddings"].mean(0)
     _, singular, directions = np.linalg.svd(centred, full_matrices=False)
     pc1 = centred @ directions[0]
-    explained = singular[0] ** 2 / max((singular**2).sum(), 1e-12)
+    train = json.loads((run / "config.json").read_text())["train_tasks"]
+    index = sorted((i for i in range(len(data["tasks"])) if (data["task_index"] == i).any()),
+                   key=lambda i: data["tasks"][i])
+    means = np.array([pc1[data["task_index"] == i].mean() for i in index])
+    steps = np.diff(means)
+    return {"tasks": data["tasks"][index], "means": means,
+            "stds": np.array([pc1[data["task_index"] == i].std() for i in index]),
+            "seen": np.array([bool(np.isclose(data["tasks"][i], train).any()) for i in index]),
+            "explained": float(singular[0] ** 2 / max((singular**2).sum(), 1e-12)),
+            "monotone": bool(len(means) > 1 and ((steps > 0).all() or (steps < 0).all()))}
+
+
+def plot_embedding(run: Path, out: Path) -> Path | None:
+    """The inferred MDP embedding's first principal component against the true task parameter:
+    mean and std over the steps of tiMe's evaluation episodes."""
+    pc1 = embedding_pc1(run)
+    if pc1 is None:
+        return None
     config = json.loads((run / "config.json").read_text())
     fig, ax = plt.subplots(figsize=(5.5, 4))
     for seen, marker, label in ((True, "o", "train task"), (False, "s", "unseen task")):
-        index = [i for i, t in enumerate(data["tasks"]) if bool(np.isclose(t, config["train_tasks"]).any()) == seen]
-        index = [i for i in index if (data["task_index"] == i).any()]
-        if index:
-            means = [pc1[data["task_index"] == i].mean() for i in index]
-            stds = [pc1[data["task_index"] == i].std() for i in index]
-            ax.errorbar(data["tasks"][index], means, yerr=stds, fmt=marker, ms=4, capsize=2, label=label,
-                        mfc="none" if not seen else None)
+        at = pc1["seen"] == seen
+        if at.any():
+            ax.errorbar(pc1["tasks"][at], pc1["means"][at], yerr=pc1["stds"][at], fmt=marker, ms=4, capsize=2,
+                        label=label, mfc="none" if not seen else None)
     ax.set_xlabel(config["parameter"])
-    ax.set_ylabel(f"embedding PC1 ({explained:.0%} of variance)")
+    ax.set_ylabel(f"embedding PC1 ({pc1['explained']:.0%} of variance)")
     ax.set_title("tiMe's inferred MDP embedding")
     ax.legend(fontsize=8)
     return save(fig, out / "embedding.png")
@@ -486,6 +502,10 @@ def fidelity_table(run: Path) -> Table | None:
                f"candidates; embedding -> task linear probe R²: buffer contexts "
                f"{fidelity['probe']['r2_buffer']:.3f}"
                + "".join(f", evaluation {name} {value:.3f}" for name, value in probe.items()))
+    pc1 = embedding_pc1(run)
+    if pc1 is not None:
+        caption += (f"; the embedding's first principal component is {'' if pc1['monotone'] else 'not '}monotone "
+                    f"in the task over the {len(pc1['tasks'])} evaluated tasks")
     table = Table(title=f"what tiMe kept of its teachers: {run.name}", box=box.SIMPLE_HEAD, caption=caption)
     table.add_column("train task", justify="right")
     for _, title, _ in columns:

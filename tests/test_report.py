@@ -125,3 +125,26 @@ def test_failure_split_separates_stalled_tasks_from_the_rest(tmp_path):
     assert result.exit_code == 0, result.output
     tested = next(line for line in result.output.splitlines() if line.strip().startswith("tiMe as tested"))
     assert tested.split()[-2:] == ["0.33", "0.95"]
+
+
+def test_embedding_pc1_is_monotone_only_where_the_embedding_follows_the_task(tmp_path):
+    run = fabricated_run(tmp_path / "a")
+    pc1 = report.embedding_pc1(run)
+    in_order = sorted(TRAIN + TEST + [0.25])
+    np.testing.assert_array_equal(pc1["tasks"], in_order)
+    assert list(pc1["seen"]) == [task in TRAIN for task in in_order]
+    assert pc1["monotone"] and pc1["explained"] > 0.99
+    with np.load(run / "eval" / "embeddings.npz") as saved:
+        data = dict(saved)
+    data["embeddings"][data["task_index"] == 2, 0] = 0.6  # task 2.0 embedded between 0.5 and 1.0: it folds back
+    np.savez(run / "eval" / "embeddings.npz", **data)
+    assert not report.embedding_pc1(run)["monotone"]
+    (run / "model").mkdir()
+    (run / "model" / "fidelity.json").write_text(json.dumps({
+        "states_per_task": 4, "candidates": 10, "mean": {"q_agreement": 0.5},
+        "per_task": [{"task": task, "q_agreement": 0.5} for task in TRAIN],
+        "probe": {"r2_buffer": 0.9, "weights": [1.0, 0.0, 0.0, 0.0], "bias": 0.0}}))
+    result = invoke("report", run)
+    assert result.exit_code == 0, result.output
+    shown = " ".join(result.output.split())
+    assert "principal component is not monotone in the task over the 6 evaluated tasks" in shown
