@@ -84,13 +84,6 @@ PAPER_TIME["halfcheetah-mass"] = PAPER_TIME["halfcheetah"]
 # higher, cosine-annealed learning rate fits Q_S to the precision random shooting needs, and a
 # tenth of the samples with an empty context teach Q_S the zero embedding that opens each episode.
 TOY_DISTILL = dict(lr=1e-3, cosine_decay=True, batch_per_task=128, empty_context_fraction=0.1)
-# The toy's `default` departs further, to run in about three minutes on a 2-core CPU: E (1x64, output
-# 32) and P (1x64) instead of 1x256 (output 256) each, a low-capacity predictor as the paper's own
-# hopper sizes are, and 20k updates instead of 40k. E and P only shape the embedding, yet held 62% of
-# an update's arithmetic. Seed 0, same data and teachers (BENCHMARKS.md, "The toy in three minutes"):
-# distill 365 -> 100 s (one thread), tiMe as tested 0.94 -> 0.93 of its teachers, Q_S's pick among 100
-# random actions loses 0.020 -> 0.023 spreads of Q_j.
-TOY_DEFAULT_DISTILL = dict(TOY_DISTILL, state_action_width=64, state_action_dim=32, model_width=64, updates=20_000)
 # Departures of the MuJoCo `default` presets from appendix B, all to fit 90 minutes on a 2-core CPU
 # (BENCHMARKS.md has the measured wall times): SAC hidden 128 instead of 256 and 0.5 updates per env
 # step instead of 1; 40k env steps per MDP on hopper instead of 1M (halfcheetah keeps the paper's
@@ -150,7 +143,7 @@ PRESETS: dict[str, dict[str, dict]] = {
             collect=dict(total_steps=5_000, learning_starts=1_000, hidden=64, batch_size=128, eval_every=500),
             teacher_kind="batch_sac", teacher=dict(hidden=64, batch_size=128), teacher_updates=10_000,
             batch_sac=dict(hidden=64, batch_size=128), batch_sac_updates=10_000,
-            distill=TOY_DEFAULT_DISTILL, episodes=5),
+            distill=dict(TOY_DISTILL, updates=40_000), episodes=5),
         "hopper": dict(
             collect=dict(total_steps=40_000, learning_starts=5_000, hidden=128, update_ratio=0.5,
                          eval_every=5_000),
