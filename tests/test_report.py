@@ -133,12 +133,14 @@ def test_embedding_pc1_is_monotone_only_where_the_embedding_follows_the_task(tmp
     in_order = sorted(TRAIN + TEST + [0.25])
     np.testing.assert_array_equal(pc1["tasks"], in_order)
     assert list(pc1["seen"]) == [task in TRAIN for task in in_order]
-    assert pc1["monotone"] and pc1["explained"] > 0.99
+    assert pc1["monotone"] and pc1["explained"] > 0.99 and pc1["rank_correlation"] == pytest.approx(1.0)
     with np.load(run / "eval" / "embeddings.npz") as saved:
         data = dict(saved)
     data["embeddings"][data["task_index"] == 2, 0] = 0.6  # task 2.0 embedded between 0.5 and 1.0: it folds back
     np.savez(run / "eval" / "embeddings.npz", **data)
-    assert not report.embedding_pc1(run)["monotone"]
+    folded = report.embedding_pc1(run)
+    # ranks 0 1 2 4 5 3: Spearman's rho = 1 - 6 * (1 + 1 + 4) / (6 * 35)
+    assert not folded["monotone"] and abs(folded["rank_correlation"]) == pytest.approx(1 - 36 / 210)
     (run / "model").mkdir()
     (run / "model" / "fidelity.json").write_text(json.dumps({
         "states_per_task": 4, "candidates": 10, "mean": {"q_agreement": 0.5},
