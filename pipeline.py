@@ -103,7 +103,10 @@ TOY_DISTILL = dict(lr=1e-3, cosine_decay=True, batch_per_task=128, empty_context
 # Acting, tiMe ranks 100 of G_S's proposals per step instead of BCQ's 10: in the middle of the
 # velocity interval G_S only sometimes proposes actions that run, and with 10 the cheetah stood on
 # 0.17 / 0.17 / 0.10 of the train tasks of seeds 0-2, with 100 on 0.10 / 0.07 / 0.10 (tiMe vs its
-# teachers on the train tasks 0.90 -> 0.94; `bench/candidates.py`, BENCHMARKS.md).
+# teachers on the train tasks 0.90 -> 0.94; `bench/candidates.py`, BENCHMARKS.md). That choice was
+# made on runs distilled with 10 candidates per state in the ranking loss, which keeps them
+# (``ranking_candidates``): drawing the acting count there too made distill 3.7x slower
+# (halfcheetah-mass, 12 against 45 updates/s) in a recipe no measurement had chosen.
 HALFCHEETAH_DISTILL = dict(ranking_loss=True, updates=20_000, batch_per_task=16, lr=1e-3, cosine_decay=True,
                            generator_width=512, act_candidates=100)
 # The thermostat (4 observations, 1 action, 96-step days) under 10 minutes on a 2-core CPU: SAC 64

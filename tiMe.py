@@ -79,6 +79,8 @@ class TiMeConfig:
     ranking_loss: bool = _doc(False, "also fit Q_S's differences between candidate actions at each state "
                                      "to Q_j's (not in the paper: acting ranks candidates whose Q_j differ by "
                                      "a fraction of Q_S's error at the data's actions)")
+    ranking_candidates: int = _doc(10, "candidate actions per state in the ranking loss (the teachers' own, "
+                                       "drawn as they act: G_j's with BCQ teachers, uniform random ones otherwise)")
     empty_context_fraction: float = _doc(0.0, "share of samples trained with an empty context (the zero "
                                               "embedding that starts every test episode)")
     shooting_candidates: int = _doc(100, "random actions per step when acting by random shooting")
@@ -355,7 +357,7 @@ def loss_terms(model: TiMe, teachers: Teachers, batch: dict[str, torch.Tensor]) 
             "reward": (reward_hat - model.standardize(flat(batch["rewards"]), "rewards")).pow(2).mean(),
         }
         if model.config.ranking_loss:
-            n = model.config.act_candidates if model.bcq_heads else model.config.shooting_candidates
+            n = model.config.ranking_candidates
             repeated = batch["obs"].repeat_interleave(n, dim=1)  # [K, B * n, obs]
             with torch.no_grad(), torch.autocast(obs.device.type, enabled=False):
                 candidates = teacher_candidates(teachers, repeated, model.max_action)

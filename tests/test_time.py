@@ -115,6 +115,21 @@ def test_precomputed_teacher_values_equal_the_ones_computed_on_the_fly():
     np.testing.assert_allclose(batch["rewards"][1, 0, 0].item(), batches[1]["rewards"][row], rtol=1e-6)
 
 
+def test_acting_settings_leave_the_distillation_unchanged():
+    """The ranking loss draws its own number of the teachers' candidates: how many proposals tiMe
+    ranks when it acts (a setting chosen after distilling) must not change what it learns."""
+    batches = random_batches(2, 200, 3, 2)
+    teacher_agent = bcq.BCQ(2, 3, 2, 1.0, replace(bcq.BCQConfig(), hidden1=16, hidden2=16, vae_hidden=16))
+    teachers = tiMe.Teachers(teacher_agent.requires_grad_(False))
+    config = replace(SMALL, updates=30, batch_per_task=16, ranking_loss=True, ranking_candidates=4,
+                     generator_width=32, perturbation_width=32)
+    weights = lambda **change: tiMe.train(batches, teachers, 1.0, replace(config, **change), seed=0).state_dict()  # noqa: E731
+    ten, hundred, more_ranked = weights(act_candidates=10), weights(act_candidates=100), weights(ranking_candidates=8)
+    for name in ten:
+        torch.testing.assert_close(ten[name], hundred[name], rtol=0, atol=0)
+    assert any(not torch.equal(ten[name], more_ranked[name]) for name in ten if name.startswith("super_q"))
+
+
 def test_holdout_split_is_disjoint_complete_and_never_empty():
     batches = random_batches(2, 100, 3, 1)
     train, held_out = tiMe.split_holdout(batches, 0.05, seed=0)
