@@ -94,6 +94,8 @@ class TiMeConfig:
     def __post_init__(self):
         if self.precision not in sac.PRECISIONS:
             raise ValueError(f"precision must be one of {', '.join(sac.PRECISIONS)}, got {self.precision!r}")
+        if self.ranking_candidates < 2:
+            raise ValueError(f"ranking_candidates must be at least 2 (it ranks them), got {self.ranking_candidates}")
         if not 0 <= self.holdout_fraction < 1:
             raise ValueError(f"holdout_fraction must be in [0, 1), got {self.holdout_fraction}")
 

@@ -128,6 +128,8 @@ def test_acting_settings_leave_the_distillation_unchanged():
     for name in ten:
         torch.testing.assert_close(ten[name], hundred[name], rtol=0, atol=0)
     assert any(not torch.equal(ten[name], more_ranked[name]) for name in ten if name.startswith("super_q"))
+    with pytest.raises(ValueError, match="ranking_candidates"):
+        replace(config, ranking_candidates=1)
 
 
 def test_holdout_split_is_disjoint_complete_and_never_empty():
