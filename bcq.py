@@ -438,16 +438,16 @@ def write_atomic(path: str | Path, data: bytes) -> None:
         raise
 
 
-def agent_bytes(agent: BCQ, metadata: dict | None = None) -> bytes:
+def agent_bytes(agent: BCQ) -> bytes:
     """Weights as a safetensors file's bytes; the config and shapes travel in its metadata."""
     info = {"k": agent.k, "obs_dim": agent.obs_dim, "act_dim": agent.act_dim,
-            "max_action": agent.max_action, "config": asdict(agent.config), **(metadata or {})}
+            "max_action": agent.max_action, "config": asdict(agent.config)}
     tensors = {name: t.detach().cpu().contiguous() for name, t in agent.state_dict().items()}
     return safetensors_bytes(tensors, metadata={"bcq": json.dumps(info)})
 
 
-def save_agent(agent: BCQ, path: str | Path, metadata: dict | None = None) -> None:
-    write_atomic(Path(path), agent_bytes(agent, metadata))
+def save_agent(agent: BCQ, path: str | Path) -> None:
+    write_atomic(Path(path), agent_bytes(agent))
 
 
 def refuse_other_shapes(build: Callable[[], nn.Module], held: dict[str, tuple[int, ...]]) -> None:

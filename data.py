@@ -91,7 +91,7 @@ def read_buffer_folder(folder: Path) -> tuple[list[Mdp], dict]:
     in [-b, b]) says the data has no env. The MDPs come in the order tasks.json lists them."""
     try:
         spec = json.loads((folder / TASKS_FILE).read_text())
-    except (OSError, json.JSONDecodeError) as e:
+    except (OSError, ValueError) as e:  # ValueError: not JSON, or not UTF-8
         raise BadInput(f"{folder / TASKS_FILE}: not readable JSON ({e})") from None
     if not isinstance(spec, dict) or not {"parameter", "files"} <= set(spec) \
             or len({"family", "env_id", "action_bound"} & set(spec)) != 1 \

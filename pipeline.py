@@ -69,7 +69,6 @@ SMALL_BCQ = dict(hidden1=32, hidden2=32, vae_hidden=32, batch_size=64)
 SMOKE_MUJOCO = dict(teacher=dict(SMALL_BCQ, updates=200), batch_sac=dict(hidden=32, batch_size=64),
                     batch_sac_updates=200, distill=dict(SMALL_TIME, updates=200), episodes=1)
 PAPER_TIME = {
-    "point": dict(),  # TiMeConfig's defaults are the toy's sizes
     "hopper": dict(embedding_dim=8, encoder_layers=3, encoder_width=256, state_action_layers=4,
                    state_action_width=16, state_action_dim=8, model_layers=2, model_width=4,
                    q_layers=8, q_width=128, batch_per_task=2),
@@ -78,8 +77,6 @@ PAPER_TIME = {
                         q_layers=8, q_width=512, generator_layers=7, generator_width=750,
                         perturbation_layers=7, perturbation_width=400, batch_per_task=2),
 }
-# The mass family is the same robot: the paper's halfcheetah sizes.
-PAPER_TIME["halfcheetah-mass"] = PAPER_TIME["halfcheetah"]
 # Departures from the paper's toy distillation (lr 3e-4, constant), measured in BENCHMARKS.md: a
 # higher, cosine-annealed learning rate fits Q_S to the precision random shooting needs, and a
 # tenth of the samples with an empty context teach Q_S the zero embedding that opens each episode.
@@ -929,6 +926,7 @@ def online_sac(progress: Progress, description: str, env_id: str, parameter: str
 
     def on_progress(step: int, info: dict) -> None:
         nonlocal last_eval
+        refuse_diverged_losses(description, info["updates"], info)
         if "eval_return" in info:
             last_eval = f"eval return {np.mean(info['eval_return']):.1f}"
         status = f"{info['sps'] * len(tasks):.0f} env steps/s"
@@ -949,6 +947,8 @@ def collect_work(progress: Progress, description: str, env_id: str, parameter: s
     agents' weights (``out``)."""
     agent, buffer, curve = online_sac(progress, description, env_id, parameter, tasks, settings, seed, device,
                                       True, checkpoint, resume)
+    # NaN weights would also have acted NaN into the buffers, so neither is written
+    refuse_diverged("collect SAC", agent)
     files = {out: sac.agent_bytes(agent)}
     for j, (k, task) in enumerate(zip(indices, tasks)):
         batch = buffer.to_numpy(j)

@@ -31,7 +31,7 @@ def load_results(run: Path) -> list[dict]:
     try:
         records = json.loads(path.read_text())
         for r in records:
-            float(r["task"]), float(r["return_mean"]), float(r["return_std"]), str(r["method"])
+            float(r["task"]), float(r["return_mean"]), float(r["return_std"]), str(r["method"]), str(r["split"])
     except (OSError, ValueError, TypeError, KeyError) as e:
         raise ValueError(f"{path}: not a bmrl results file ({e})") from None
     return records
@@ -58,7 +58,7 @@ def normalized_score(value: float, random: float, reference: float) -> float | N
 
 def score_rows(run: Path) -> list[dict]:
     """One row per (method, task) with its normalized score. The reference is the oracle (SAC
-    from scratch on that task, DESIGN.md) where the run has one, else the task's own teacher;
+    from scratch on that task) where the run has one, else the task's own teacher;
     sweep tasks have neither and get no score. ``vs_teachers`` is the score against the teachers'
     return at that task (``teacher_references``), on every task inside the train tasks' span."""
     records = load_results(run)

@@ -458,7 +458,7 @@ def train_online(env_id: str, env_kwargs: list[dict], config: SACConfig, seed: i
     buffer = ReplayBuffer(k, config.total_steps, obs_dim, act_dim, device)
     envs.action_space.seed(seed)
     obs, _ = envs.reset(seed=seed)
-    curve, updates_done, first = [], 0, 1
+    curve, updates_done, first, losses = [], 0, 1, {}
     if resume is not None:
         tensors, info = resume
         first = restore_training_state(parts, resume) + 1
@@ -500,16 +500,18 @@ def train_online(env_id: str, env_kwargs: list[dict], config: SACConfig, seed: i
         if step > config.learning_starts:
             due = int((step - config.learning_starts) * config.update_ratio)
             while updates_done < due:
-                agent.update(buffer.sample(config.batch_size))
+                losses = agent.update(buffer.sample(config.batch_size))
                 updates_done += 1
-        sps = (step - first + 1) / (time.perf_counter() - start)
-        if step % config.eval_every == 0 or step == config.total_steps:
+        evaluating = step % config.eval_every == 0 or step == config.total_steps
+        if evaluating:
             returns = evaluate(agent, eval_envs, config.eval_episodes, seed + 10_000)
             curve.append([step, *returns.tolist()])
-            if progress:
-                progress(step, {"sps": sps, "eval_return": returns, "updates": updates_done})
-        elif progress and step % 100 == 0:
-            progress(step, {"sps": sps, "updates": updates_done})
+        if progress and (evaluating or step % 100 == 0):
+            # the latest update's losses go with each report (a host sync every 100 env steps), so
+            # the caller can stop a training that diverged before its checkpoint keeps it
+            report = {"sps": (step - first + 1) / (time.perf_counter() - start), "updates": updates_done,
+                      **{key: value.cpu().numpy() for key, value in losses.items()}}
+            progress(step, {**report, "eval_return": returns} if evaluating else report)
         if checkpoint and (step % 100 == 0 or step == config.total_steps):
             checkpoint(step, lambda: state(step))  # noqa: B023 (called at once)
     envs.close()
@@ -562,16 +564,16 @@ def train_batch_agents(batches: list[dict[str, np.ndarray]], low, high, config: 
 # --------------------------------------------------------------------------- saving
 
 
-def agent_bytes(agent: SAC, metadata: dict | None = None) -> bytes:
+def agent_bytes(agent: SAC) -> bytes:
     """Weights as a safetensors file's bytes; the config and shapes travel in its metadata."""
     info = {"k": agent.k, "obs_dim": agent.obs_dim, "act_dim": agent.act_dim,
-            "config": asdict(agent.config), **(metadata or {})}
+            "config": asdict(agent.config)}
     tensors = {name: t.detach().cpu().contiguous() for name, t in agent.state_dict().items()}
     return safetensors_bytes(tensors, metadata={"sac": json.dumps(info)})
 
 
-def save_agent(agent: SAC, path: str | Path, metadata: dict | None = None) -> None:
-    write_atomic(Path(path), agent_bytes(agent, metadata))
+def save_agent(agent: SAC, path: str | Path) -> None:
+    write_atomic(Path(path), agent_bytes(agent))
 
 
 def refuse_other_shapes(build: Callable[[], nn.Module], held: dict[str, tuple[int, ...]]) -> None:

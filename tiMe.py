@@ -718,12 +718,11 @@ def run_episodes(policy, env_id: str, env_kwargs: list[dict], episodes: int, see
 # --------------------------------------------------------------------------- saving
 
 
-def save_model(model: TiMe, path: str | Path, metadata: dict | None = None) -> None:
+def save_model(model: TiMe, path: str | Path) -> None:
     """Weights as safetensors (atomic); config and shapes in the file's metadata."""
     path = Path(path)
     info = {"obs_dim": model.obs_dim, "act_dim": model.act_dim, "max_action": model.max_action,
-            "bcq_heads": model.bcq_heads, "latent_dim": model.latent_dim, "config": asdict(model.config),
-            **(metadata or {})}
+            "bcq_heads": model.bcq_heads, "latent_dim": model.latent_dim, "config": asdict(model.config)}
     tensors = {name: t.detach().cpu().contiguous() for name, t in model.state_dict().items()}
     sac.write_atomic(path, safetensors_bytes(tensors, metadata={"time": json.dumps(info)}))
 

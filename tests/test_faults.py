@@ -199,6 +199,17 @@ def test_a_network_that_diverges_is_not_saved_or_marked_done(smoke_run, tmp_path
     assert not list((run / "teachers").iterdir())
 
 
+def test_a_collect_that_diverges_writes_no_buffers_and_no_checkpoint(smoke_run, tmp_path):
+    run = copy_of(smoke_run, tmp_path)
+    config = json.loads((run / "config.json").read_text())
+    config["phases"]["collect"].update(policy_lr=1e30, q_lr=1e30)  # Adam steps that overflow float32
+    (run / "config.json").write_text(json.dumps(config))
+    (run / "phases.json").write_text("{}")
+    before = snapshot(run)
+    assert_error_line(invoke("run", "--out", run), "NaN or inf by update")
+    assert snapshot(run) == before
+
+
 def test_weights_that_diverged_on_disk_are_refused(smoke_run, tmp_path):
     run = copy_of(smoke_run, tmp_path)
     path = run / "model" / "time.safetensors"
