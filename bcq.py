@@ -424,12 +424,19 @@ def write_atomic(path: str | Path, data: bytes) -> None:
     """Write ``data`` to ``path`` so that a reader sees the old file or the new one, never a part: a
     temp file of a fresh name in the same folder (created exclusively, so no existing file or link
     there is ever followed), then ``os.replace``. If the write fails (disk full, read-only), the
-    temp file is removed and the OSError names ``path``."""
+    temp file is removed and the OSError names ``path``. The file gets the permissions of any new
+    file (mkstemp's are owner-only) and is on disk before it replaces the old one (fsync), so a
+    power cut cannot leave an empty file either."""
     path = Path(path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:
+            umask = os.umask(0o022)  # the only way to read it is to set it
+            os.umask(umask)
+            os.fchmod(f.fileno(), 0o666 & ~umask)
             f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException as e:
         Path(tmp).unlink(missing_ok=True)

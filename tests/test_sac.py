@@ -1,4 +1,5 @@
 import copy
+import os
 from dataclasses import replace
 
 import numpy as np
@@ -168,3 +169,15 @@ def test_sac_runs_copied_alone(tmp_path):
                  "--hidden", "16", "--batch-size", "32", "--out", "b")
     assert result.returncode == 0, result.stderr
     assert "eval return per MDP" in result.stdout
+
+
+def test_a_written_file_has_the_usual_permissions_and_no_temp_file_is_left(tmp_path):
+    before = os.umask(0o027)
+    try:
+        sac.write_atomic(tmp_path / "a.json", b"old")
+        sac.write_atomic(tmp_path / "a.json", b"new")
+    finally:
+        os.umask(before)
+    assert (tmp_path / "a.json").read_bytes() == b"new"
+    assert (tmp_path / "a.json").stat().st_mode & 0o777 == 0o640  # mkstemp alone would give 0o600
+    assert [p.name for p in tmp_path.iterdir()] == ["a.json"]
