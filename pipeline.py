@@ -639,7 +639,7 @@ class Run:
         elif isinstance(data, str):
             data = data.encode()
         elif not isinstance(data, bytes):
-            data = (json.dumps(data, indent=2) + "\n").encode()
+            data = json_bytes(data)
         try:
             sac.write_atomic(self.path / name, data)
         except OSError as e:
