@@ -85,7 +85,8 @@ class TiMeConfig:
                                               "embedding that starts every test episode)")
     shooting_candidates: int = _doc(100, "random actions per step when acting by random shooting")
     act_candidates: int = _doc(10, "G_S proposals per step when acting BCQ's way")
-    phi: float = _doc(0.05, "largest perturbation of xi_S, as a fraction of the action range")
+    phi: float = _doc(0.05, "largest perturbation of xi_S, as a fraction of the action range "
+                            "(distilling from BCQ teachers sets it to theirs)")
     holdout_fraction: float = _doc(0.02, "share of each MDP's transitions kept out of training, on which "
                                          "the fidelity to the teachers is measured")
     precision: str = _doc("fp32", "fp32, or bf16: the heads' hidden layers under bfloat16 autocast, their "
@@ -445,7 +446,8 @@ def fidelity(model: TiMe, teachers: Teachers, held_out: list[dict[str, np.ndarra
     every train MDP, each with a context drawn from that MDP's ``contexts`` batch:
 
     - ``q_error``: RMSE of Q_S against Q_j over the candidate actions at a state (G_j's with BCQ
-      teachers, uniform random ones for random shooting), relative to ``q_spread``, the spread (std)
+      teachers, uniform random ones for random shooting; as many as tiMe weighs when it acts, so
+      ``act_candidates`` or ``shooting_candidates``), relative to ``q_spread``, the spread (std)
       of Q_j over those candidates; ``q_ranking_error`` the same after removing each state's mean
       (what an argmax sees); ``q_agreement`` the share of states where Q_S and Q_j pick the same
       candidate, ``q_regret`` what Q_S's pick loses in Q_j against Q_j's own pick, in spreads;
