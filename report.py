@@ -60,7 +60,10 @@ def score_rows(run: Path) -> list[dict]:
     """One row per (method, task) with its normalized score. The reference is the oracle (SAC
     from scratch on that task) where the run has one, else the task's own teacher;
     sweep tasks have neither and get no score. ``vs_teachers`` is the score against the teachers'
-    return at that task (``teacher_references``), on every task inside the train tasks' span."""
+    return at that task (``teacher_references``), on every task inside the train tasks' span.
+    Where an oracle task has no teacher of its own, a "teacher" row marked ``interpolated`` holds
+    that interpolated return, scored against the oracle: the ceiling that a distillation which
+    kept everything of its teachers would reach there."""
     records = load_results(run)
     by_key = {(r["method"], round(r["task"], 9)): r for r in records}
     teachers = teacher_references(records)
@@ -76,6 +79,13 @@ def score_rows(run: Path) -> list[dict]:
             vs_teachers = normalized_score(record["return_mean"], random["return_mean"], teachers[key])
         rows.append({**record, "normalized": score, "reference": reference["method"] if reference else None,
                      "vs_teachers": vs_teachers})
+    for record in records:
+        key = round(record["task"], 9)
+        random = by_key.get(("random", key))
+        if record["method"] == "oracle" and ("teacher", key) not in by_key and key in teachers and random:
+            rows.append({"method": "teacher", "task": record["task"], "split": record["split"], "interpolated": True,
+                         "return_mean": teachers[key], "return_std": 0.0, "reference": "oracle", "vs_teachers": 1.0,
+                         "normalized": normalized_score(teachers[key], random["return_mean"], record["return_mean"])})
     rank = {m: i for i, m in enumerate(METHOD_ORDER)}
     return sorted(rows, key=lambda r: (rank.get(r["method"], len(rank)), r["task"]))
 
@@ -216,7 +226,9 @@ def results_table(run: Path, config: dict) -> Table:
     references = {row["reference"] for row in rows if row["split"] != "sweep" and row["reference"]}
     table = Table(title=f"zero-shot returns: {run.name}", box=box.SIMPLE_HEAD,
                   caption=f"return (normalized); {NORMALIZED}, reference: "
-                          f"{' or '.join(sorted(references)) or 'none yet'}")
+                          f"{' or '.join(sorted(references)) or 'none yet'}"
+                          + ("; teacher on a test task: interpolated, what a distillation that kept everything "
+                             "would earn" if any(r.get("interpolated") for r in rows) else ""))
     table.add_column("method")
     for task in config["test_tasks"]:
         table.add_column(f"test {task:.4g}", justify="right")

@@ -108,6 +108,10 @@ def test_every_task_in_the_train_span_is_scored_against_the_interpolated_teacher
     assert get[("tiMe", 0.25)]["vs_teachers"] == pytest.approx(140 / 170)  # teachers -40 at 0 and 1, random -210
     assert get[("batch_sac", 1.5)]["vs_teachers"] == pytest.approx(50 / 160)
     assert report.split_mean([get[("tiMe", t)] for t in TRAIN], "train") == pytest.approx(0.9)
+    # and the interpolated teachers themselves against the oracle: the ceiling the data gives tiMe
+    assert get[("teacher", 0.5)]["interpolated"] and not get[("teacher", 1.0)].get("interpolated")
+    assert get[("teacher", 0.5)]["normalized"] == pytest.approx(160 / 150)  # teacher -40, oracle -50, random -200
+    assert ("teacher", 0.25) not in get  # a sweep task has no oracle to score it against
 
 
 def test_failure_split_separates_stalled_tasks_from_the_rest(tmp_path):
