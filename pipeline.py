@@ -85,8 +85,8 @@ TOY_DISTILL = dict(lr=1e-3, cosine_decay=True, batch_per_task=128, empty_context
 # (BENCHMARKS.md has the measured wall times): SAC hidden 128 instead of 256 and 0.5 updates per env
 # step instead of 1; 40k env steps per MDP on hopper instead of 1M (halfcheetah keeps the paper's
 # 60k: at 30k no agent in the data runs); BCQ 20k updates at 128-wide networks and VAE instead of
-# 400-300 / 750; on hopper tiMe 10k updates instead of 200k and 4 transitions per MDP per minibatch
-# instead of 2; on halfcheetah a 2x128 set encoder and 3x128 Q_S instead of 7x512 and 8x512.
+# 400-300 / 750; on hopper tiMe 20k updates instead of 200k (HOPPER_DISTILL below); on halfcheetah a
+# 2x128 set encoder and 3x128 Q_S instead of 7x512 and 8x512.
 # The halfcheetah distillation departs further, from what its diagnosis showed (BENCHMARKS.md,
 # "Where the distillation loses"): Q_j differs between BCQ's candidate actions at a state by 0.1,
 # forty times less than Q_S's error at the data's actions, so Q_S learns those differences
@@ -106,6 +106,15 @@ TOY_DISTILL = dict(lr=1e-3, cosine_decay=True, batch_per_task=128, empty_context
 # (halfcheetah-mass, 12 against 45 updates/s) in a recipe no measurement had chosen.
 HALFCHEETAH_DISTILL = dict(ranking_loss=True, updates=20_000, batch_per_task=16, lr=1e-3, cosine_decay=True,
                            generator_width=512, act_candidates=100)
+# hopper keeps the paper's network sizes but takes halfcheetah's optimisation (ranking loss, 20k
+# updates of 16 transitions per MDP, cosine-annealed 1e-3) and the toy's 10% of empty contexts. With
+# the paper's loss and 10k updates of 4 transitions at 3e-4, G_S fit its teachers to 0.145 (their
+# spread from their average: 0.27) and its candidates, even ranked by the teachers' own Q_j, lost
+# a quarter of the return (diagnosis 0.77; tiMe as tested 0.74). With this recipe: 0.026, 0.99 and
+# 0.96 (seed 0, train tasks only; bench/distill_recipes.py, BENCHMARKS.md "hopper: the distillation
+# its diagnosis asked for"). The distill takes about 11 minutes instead of 1.5.
+HOPPER_DISTILL = dict(ranking_loss=True, updates=20_000, batch_per_task=16, lr=1e-3, cosine_decay=True,
+                      empty_context_fraction=0.1)
 # The thermostat (4 observations, 1 action, 96-step days) under 10 minutes on a 2-core CPU: SAC 64
 # wide, 8k env steps per building (83 days: its episodes are short and its optimum is almost a
 # function of the current observation), half an update per step; BCQ teachers 64 wide (VAE 64)
@@ -149,7 +158,7 @@ PRESETS: dict[str, dict[str, dict]] = {
                          eval_every=5_000),
             teacher=dict(hidden1=128, hidden2=128, vae_hidden=128, updates=20_000),
             batch_sac=dict(hidden=128), batch_sac_updates=10_000,
-            distill=dict(PAPER_TIME["hopper"], updates=10_000, batch_per_task=4), episodes=2),
+            distill=dict(PAPER_TIME["hopper"], **HOPPER_DISTILL), episodes=2),
         "halfcheetah": dict(
             collect=dict(total_steps=60_000, learning_starts=2_000, hidden=128, update_ratio=0.5,
                          eval_every=2_000),
