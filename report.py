@@ -79,9 +79,6 @@ def score_rows(run: Path) -> list[dict]:
             vs_teachers = normalized_score(record["return_mean"], random["return_mean"], teachers[key])
         rows.append({**record, "normalized": score, "reference": reference["method"] if reference else None,
                      "vs_teachers": vs_teachers})
-    for record in records:
-        key = round(record["task"], 9)
-        random = by_key.get(("random", key))
         if record["method"] == "oracle" and ("teacher", key) not in by_key and key in teachers and random:
             rows.append({"method": "teacher", "task": record["task"], "split": record["split"], "interpolated": True,
                          "return_mean": teachers[key], "return_std": 0.0, "reference": "oracle", "vs_teachers": 1.0,
