@@ -106,7 +106,7 @@ def print_tables(run: pipeline.Run) -> None:
     and the diagnosis, where the run has them."""
     if not run.offline:
         console.print(results_table(run))
-    for make in (report.fidelity_table, report.diagnosis_table):
+    for make in (report.fidelity_table, report.diagnosis_table, report.visits_table):
         table = pipeline.checked(make, run.path)
         if table is not None:
             console.print(table)
@@ -164,16 +164,32 @@ def how_to_run(checkpoint_every: float, engine: str = "serial", ray_address: str
     return apply
 
 
+def given(ctx: typer.Context, *names: str) -> dict:
+    """The options among ``names`` that the command line set (not left at their defaults). By the
+    source's name: typer may bring its own copy of click's ParameterSource."""
+    return {name: ctx.params[name] for name in names
+            if getattr(ctx.get_parameter_source(name), "name", None) == "COMMANDLINE"
+            and not (name == "precision" and ctx.params[name] == "auto")}
+
+
 def start_run(family: str | None, env_id: str | None, task_kwarg: str | None, tasks: str | None,
               test_tasks: str | None, mdps: int | None, preset: str, seed: int, device: str, out: Path | None,
-              precision: str, groups: int) -> pipeline.Run:
+              precision: str, groups: int, asked: dict | None = None) -> pipeline.Run:
     """A run of a built-in family, or of the family from ``--env-id``; with neither, the run that
-    ``out`` holds, on its own settings, or else a new run of ``point``."""
+    ``out`` holds, on its own settings, or else a new run of ``point``. ``asked``: the settings the
+    command line gave, which a resumed run must hold too (``given``)."""
     if env_id is None:
         if task_kwarg is not None or tasks is not None or test_tasks is not None:
             raise pipeline.BadInput("--task-kwarg, --tasks and --test-tasks go with --env-id")
         if family is None and out is not None and (out / "config.json").is_file():
             run = pipeline.Run.open(out, device)
+            # a resume goes on with the run's own settings: one asked for on top would be ignored
+            differ = {key: value for key, value in (asked or {}).items() if run.config.get(key) != value}
+            if differ:
+                held = ", ".join(f"{key}={run.config.get(key)}" for key in differ)
+                options = " ".join(f"--{key}" for key in differ)
+                raise pipeline.BadInput(f"--out {out} holds a run with {held}; leave out {options} to resume it, "
+                                        "or choose another folder")
         else:
             run = pipeline.Run.prepare(family or "point", mdps, preset, seed, device, out, precision,
                                        groups=groups)
@@ -287,7 +303,7 @@ def diagnose(
         pipeline.checked_episodes(episodes, folder.config)
         with RichProgress() as progress:
             pipeline.diagnose(folder, progress, again=True, episodes=episodes)
-        for make in (report.diagnosis_table, report.fidelity_table):
+        for make in (report.diagnosis_table, report.visits_table, report.fidelity_table):
             table = pipeline.checked(make, folder.path)
             if table is not None:
                 console.print(table)
@@ -317,7 +333,8 @@ def report_command(runs: list[Path] = typer.Argument(..., help="run folder(s) wi
 
 @app.command()
 def run(
-    family: str = typer.Argument(None, help=FAMILY + "; default point"), mdps: int = MDPS, preset: str = PRESET,
+    ctx: typer.Context, family: str = typer.Argument(None, help=FAMILY + "; default point"), mdps: int = MDPS,
+    preset: str = PRESET,
     seed: int = SEED, device: str = DEVICE, precision: str = PRECISION, out: Path = OUT,
     checkpoint_every: float = CHECKPOINT_EVERY,
     oracle: bool = typer.Option(True, help="train the oracle (SAC from scratch on each test task) that "
@@ -330,7 +347,7 @@ def run(
     with one_line_errors():
         how = how_to_run(checkpoint_every, engine, ray_address, ray_cpus, ray_gpus, ray_retries)
         folder = how(start_run(family, env_id, task_kwarg, tasks, test_tasks, mdps, preset, seed, device, out,
-                               precision, groups))
+                               precision, groups, given(ctx, "mdps", "preset", "seed", "precision", "groups")))
         with RichProgress() as progress:
             for phase in pipeline.PHASES:
                 if oracle or phase is not pipeline.oracle:

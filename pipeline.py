@@ -1328,13 +1328,14 @@ def evaluate(run: Run, progress: Progress, episodes: int | None = None) -> None:
 
 
 def diagnosis(run: Run, model: tiMe.TiMe, teachers: tiMe.Teachers, batches: list[dict[str, np.ndarray]],
-              progress: Progress, episodes: int) -> dict:
+              held_out: list[dict[str, np.ndarray]], progress: Progress, episodes: int) -> dict:
     """Which part of tiMe loses the return, by rollouts on every train task: the teacher; tiMe with
     one part swapped for the teacher's (its candidates ranked by Q_S, tiMe's candidates ranked by
     Q_j: both with the embedding fixed to the MDP's mean over buffer contexts, so that identifying
     the MDP is not in question); tiMe with that fixed embedding; tiMe as tested (zero embedding,
     then its own transitions); random. ``vs_teacher`` is (R - R_random) / (R_teacher - R_random) per
-    task, then the mean."""
+    task, then the mean. With BCQ teachers, also what tiMe kept of them where the teacher and tiMe
+    go (``fidelity_at_visits``)."""
     config, seed = run.config, run.seed("diagnose")
     rows = list(range(teachers.k))
     fixed = tiMe.buffer_embeddings(model, batches, seed=seed)
@@ -1368,7 +1369,51 @@ def diagnosis(run: Run, model: tiMe.TiMe, teachers: tiMe.Teachers, batches: list
         if "mean_velocity" in results[name]:
             row["mean_velocity"] = float(results[name]["mean_velocity"].mean())
         table.append(row)
-    return {"tasks": config["train_tasks"], "episodes": episodes, "rows": table}
+    result = {"tasks": config["train_tasks"], "episodes": episodes, "rows": table}
+    if teachers.is_bcq:
+        first = {name: results[name]["returns"][:, 0] for name in ("teacher", "tiMe as tested", "random")}
+        failed = first["tiMe as tested"] < (first["teacher"] + first["random"]) / 2
+        result["fidelity_at_visits"] = fidelity_at_visits(
+            model, teachers, batches, held_out, {name: results[name]["trajectories"] for name in first},
+            failed, config["train_tasks"], seed)
+    return result
+
+
+VISIT_COLUMNS = ("distance_to_data", "generator_error", "generator_teacher_to_average", "perturbation_error",
+                 "perturbation_size", "q_agreement", "q_regret")
+
+
+def fidelity_at_visits(model: tiMe.TiMe, teachers: tiMe.Teachers, batches: list[dict[str, np.ndarray]],
+                       held_out: list[dict[str, np.ndarray]], trajectories: dict[str, list[np.ndarray]],
+                       failed: np.ndarray, tasks: list[float], seed: int, states: int = 256) -> list[dict]:
+    """``tiMe.fidelity`` where the policies go: model/fidelity.json measures G_S, xi_S and Q_S on
+    held-out transitions of the data, but a policy that drifts off the data's states meets states
+    that measurement never saw. Rows: the held-out transitions, then ``states`` evenly spaced states
+    of each policy's first episode on every train task (``trajectories``), tiMe's split into the
+    tasks whose episode ``failed`` and the rest; each with ``tiMe.distance_to_data``."""
+    def visited(trajectory: np.ndarray) -> dict[str, np.ndarray]:
+        picks = np.linspace(0, len(trajectory) - 2, states).round().astype(int)  # the states it acted in
+        return {"obs": trajectory[picks].astype(np.float32), "actions": np.zeros((states, model.act_dim), np.float32),
+                "rewards": np.zeros(states, np.float32)}
+
+    sources = {"held-out transitions": held_out, "teacher's visits": [visited(t) for t in trajectories["teacher"]],
+               "tiMe's visits": [visited(t) for t in trajectories["tiMe as tested"]]}
+    per_task = {}
+    for name, where in sources.items():
+        kept = tiMe.fidelity(model, teachers, where, batches, tasks, seed, states)["per_task"]
+        per_task[name] = [{**row, "distance_to_data": tiMe.distance_to_data(model, at["obs"], data["obs"], seed=seed)}
+                          for row, at, data in zip(kept, where, batches)]
+    everywhere = np.ones(len(tasks), bool)
+    groups = [(name, name, everywhere) for name in sources] + [
+        ("tiMe's visits, tasks it failed", "tiMe's visits", failed),
+        ("tiMe's visits, the rest", "tiMe's visits", ~failed)]
+    rows = []
+    for name, source, keep in groups:
+        picked = [row for row, k in zip(per_task[source], keep) if k]
+        if picked:
+            rows.append({"states": name, "tasks": len(picked),
+                         **{c: float(np.mean([row[c] for row in picked])) for c in VISIT_COLUMNS}})
+    return rows
 
 
 @phase("diagnose", needs="distill")
@@ -1380,8 +1425,8 @@ def diagnose(run: Run, progress: Progress, episodes: int | None = None) -> None:
     batches = run.buffers(progress)
     model = run.weights("model", "model/time.safetensors", tiMe.load_model)
     teachers = run.weights("teachers", "teachers/teachers.safetensors", tiMe.load_teachers, run.config["mdps"])
-    train, _ = tiMe.split_holdout(batches, model.config.holdout_fraction, run.seed("distill"))
-    result = diagnosis(run, model, teachers, train, progress, checked_episodes(episodes, run.config))
+    train, held_out = tiMe.split_holdout(batches, model.config.holdout_fraction, run.seed("distill"))
+    result = diagnosis(run, model, teachers, train, held_out, progress, checked_episodes(episodes, run.config))
     run.folder("eval")
     run.write("eval/diagnosis.json", result)
 

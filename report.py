@@ -564,3 +564,26 @@ def diagnosis_table(run: Path) -> Table | None:
                       f"{row['vs_teacher']:.2f}", f"{failed:.2f}", "" if rest is None else f"{rest:.2f}",
                       f"{row['mean_velocity']:.2f}" if "mean_velocity" in row else "")
     return table
+
+
+VISIT_COLUMNS = [("tasks", "tasks", "{:d}"), ("distance_to_data", "distance to data (stds)", "{:.2f}")] + [
+    column for column in FIDELITY_COLUMNS if column[0] in ("generator_error", "generator_teacher_to_average",
+                                                           "perturbation_error", "perturbation_size",
+                                                           "q_agreement", "q_regret")]
+
+
+def visits_table(run: Path) -> Table | None:
+    """What tiMe kept of its teachers where the teacher and tiMe go, against the held-out data."""
+    diagnosis = load_json(run, "eval/diagnosis.json")
+    if diagnosis is None or not diagnosis.get("fidelity_at_visits"):
+        return None
+    table = Table(title=f"what tiMe kept of its teachers where the policies go: {run.name}", box=box.SIMPLE_HEAD,
+                  caption="the states of each policy's first episode on every train task (tiMe as tested), "
+                          "against the held-out transitions; distance to data: to the nearest train state of "
+                          "the MDP, in the data's standard deviations per dimension")
+    table.add_column("states")
+    for _, title, _ in VISIT_COLUMNS:
+        table.add_column(title, justify="right")
+    for row in diagnosis["fidelity_at_visits"]:
+        table.add_row(row["states"], *(fmt.format(row[key]) for key, _, fmt in VISIT_COLUMNS))
+    return table

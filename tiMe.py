@@ -83,6 +83,9 @@ class TiMeConfig:
                                        "drawn as they act: G_j's with BCQ teachers, uniform random ones otherwise)")
     empty_context_fraction: float = _doc(0.0, "share of samples trained with an empty context (the zero "
                                               "embedding that starts every test episode)")
+    state_noise: float = _doc(0.0, "Gaussian noise, in the data's standard deviations per observation "
+                                   "dimension, added to the states at which G_S and xi_S are fitted to their "
+                                   "teachers (not in the paper: tiMe's own rollouts leave the data's states)")
     shooting_candidates: int = _doc(100, "random actions per step when acting by random shooting")
     act_candidates: int = _doc(10, "G_S proposals per step when acting BCQ's way")
     phi: float = _doc(0.05, "largest perturbation of xi_S, as a fraction of the action range "
@@ -97,6 +100,8 @@ class TiMeConfig:
             raise ValueError(f"precision must be one of {', '.join(sac.PRECISIONS)}, got {self.precision!r}")
         if self.ranking_candidates < 2:
             raise ValueError(f"ranking_candidates must be at least 2 (it ranks them), got {self.ranking_candidates}")
+        if self.state_noise < 0:
+            raise ValueError(f"state_noise must be at least 0, got {self.state_noise}")
         if not 0 <= self.holdout_fraction < 1:
             raise ValueError(f"holdout_fraction must be in [0, 1), got {self.holdout_fraction}")
 
@@ -370,11 +375,16 @@ def loss_terms(model: TiMe, teachers: Teachers, batch: dict[str, torch.Tensor]) 
             terms["q_ranking"] = (centred(student) - gaps).pow(2).mean()
         if model.bcq_heads:
             z = bcq.sample_latent((k, b, model.latent_dim), obs.device)
+            states = batch["obs"]
+            if model.config.state_noise > 0:  # the teachers can be asked anywhere, not only at the data's states
+                spread = model.config.state_noise * model.transition_std[model.layout["obs"]]
+                states = states + spread * torch.randn_like(states)
             with torch.no_grad(), torch.autocast(obs.device.type, enabled=False):
-                teacher_action = teachers.generate(batch["obs"], z)
-                teacher_perturbation = flat(teachers.perturbation(batch["obs"], teacher_action))
-            terms["generator"] = (model.generate(obs, flat(z), embedding) - flat(teacher_action)).pow(2).sum(-1).mean()
-            terms["perturbation"] = (model.perturbation(obs, flat(teacher_action), embedding)
+                teacher_action = teachers.generate(states, z)
+                teacher_perturbation = flat(teachers.perturbation(states, teacher_action))
+            terms["generator"] = (model.generate(flat(states), flat(z), embedding)
+                                  - flat(teacher_action)).pow(2).sum(-1).mean()
+            terms["perturbation"] = (model.perturbation(flat(states), flat(teacher_action), embedding)
                                      - teacher_perturbation).pow(2).sum(-1).mean()
     return terms
 
@@ -520,6 +530,19 @@ def fidelity(model: TiMe, teachers: Teachers, held_out: list[dict[str, np.ndarra
                      for i, task in enumerate(tasks)],
         "probe": probe,
     }
+
+
+@torch.no_grad()
+def distance_to_data(model: TiMe, states: np.ndarray, data: np.ndarray, reference: int = 20_000,
+                     seed: int = 0) -> float:
+    """How far ``states`` [S, obs] lie from the observations ``data`` [N, obs] an MDP's heads were
+    fitted on: the mean over ``states`` of the distance to the nearest of ``reference`` of them, in
+    the data's standard deviations per observation dimension (the root mean square over dimensions)."""
+    pick = np.random.default_rng(seed).choice(len(data), min(reference, len(data)), replace=False)
+    scaled = lambda x: model.normalize_obs(torch.as_tensor(x, dtype=torch.float32,  # noqa: E731
+                                                           device=model.transition_mean.device))
+    nearest = torch.cdist(scaled(states), scaled(data[pick])).min(1).values
+    return float(nearest.mean() / np.sqrt(model.obs_dim))
 
 
 def linear_probe(embeddings: np.ndarray, targets: np.ndarray) -> dict:

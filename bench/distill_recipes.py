@@ -55,18 +55,22 @@ def main() -> None:
                            lambda update, info, curve=curve: curve.append({"update": update, **info}))
         wall = time.perf_counter() - start
         kept = tiMe.fidelity(model, teachers, held_out, train, run.config["train_tasks"], seed)
-        diagnosis = pipeline.diagnosis(run, model, teachers, train, pipeline.PrintProgress(lambda _: None),
+        diagnosis = pipeline.diagnosis(run, model, teachers, train, held_out, pipeline.PrintProgress(lambda _: None),
                                        args.episodes)
         result = {"recipe": name, "overrides": json.loads(overrides), "run": str(args.run),
                   "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="minutes"),
                   "threads": torch.get_num_threads(), "distill_s": round(wall, 1),
                   "final_losses": curve[-1], "fidelity": kept["mean"], "probe_r2": kept["probe"]["r2_buffer"],
                   "diagnosis": {row["policy"]: {k: row[k] for k in ("return_mean", "vs_teacher", "mean_velocity")
-                                                if k in row} for row in diagnosis["rows"]}}
+                                                if k in row} for row in diagnosis["rows"]},
+                  "fidelity_at_visits": diagnosis.get("fidelity_at_visits", [])}
         line = ", ".join(f"{k} {kept['mean'][k]:.3g}" for k in HEADLINE if k in kept["mean"])
         print(f"{name}: {wall:.0f} s; {line}; probe R² {kept['probe']['r2_buffer']:.3f}")
         for row in diagnosis["rows"]:
             print(f"   {row['policy']:<32} return {row['return_mean']:8.1f}  vs teacher {row['vs_teacher']:.2f}")
+        for row in result["fidelity_at_visits"]:
+            print(f"   {row['states']:<32} {row['tasks']:3d} tasks: distance to data {row['distance_to_data']:.2f}, "
+                  f"|G_S - G_j|² {row['generator_error']:.3g}, Q_S picks Q_j's action {row['q_agreement']:.2f}")
         if args.out:
             with open(args.out, "a") as f:
                 f.write(json.dumps(result) + "\n")

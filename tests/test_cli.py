@@ -76,6 +76,9 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, point_run):
     # nor resumed at another precision: its phases would mix fp32 and bf16 updates
     assert_bad_input(invoke("collect", "point", "--preset", "smoke", "--seed", "3", "--precision", "bf16",
                             "--out", point_run), "precision=fp32")
+    # a resume goes on with the run's own settings, so one asked for on top of them is refused
+    assert_bad_input(invoke("run", "--seed", "0", "--preset", "smoke", "--out", point_run),
+                     "holds a run with seed=3; leave out --seed to resume it")
     assert (point_run / "config.json").read_text() == before
     # a folder that cannot be created
     assert_bad_input(invoke("collect", "point", "--out", other / "notes.txt" / "run"), "cannot write")

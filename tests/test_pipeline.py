@@ -224,6 +224,14 @@ def test_diagnose_swaps_tiMe_s_parts_for_the_teachers(halfcheetah_smoke, tmp_pat
     rows = {row["policy"]: row for row in diagnosis["rows"]}
     assert rows["teacher"]["vs_teacher"] == pytest.approx(1.0) and rows["random"]["vs_teacher"] == pytest.approx(0.0)
     assert all(len(row["returns"]) == 4 and "mean_velocity" in row for row in diagnosis["rows"])
+    # the fidelity also where the policies go: the teacher's and tiMe's states, by the same measure
+    visits = {row["states"]: row for row in diagnosis["fidelity_at_visits"]}
+    assert list(visits)[:3] == ["held-out transitions", "teacher's visits", "tiMe's visits"]
+    assert all(row["tasks"] == 4 for row in list(visits.values())[:3])
+    split = [row["tasks"] for name, row in visits.items() if name.startswith("tiMe's visits, ")]
+    assert sum(split) == 4
+    assert all(row["distance_to_data"] >= 0 and 0 <= row["q_agreement"] <= 1 for row in visits.values())
+    assert "where the policies go" in output
     again = invoke("diagnose", out, "--episodes", "1")
     assert again.exit_code == 0, again.output
     assert "tiMe's candidates, Q_j" in again.output

@@ -169,6 +169,35 @@ def test_fidelity_sees_a_generator_conditioned_on_the_mdp():
     assert baseline["generator_error"] > mean["generator_teacher_to_average"]
 
 
+def test_state_noise_fits_the_proposers_beyond_the_data_s_states():
+    """Teachers can be asked anywhere: with state_noise, G_S also matches them at states wider than
+    the data's (here 3 times its spread), where a G_S fitted at the data's states alone guesses."""
+    torch.manual_seed(0)
+    batches = random_batches(2, 400, 3, 2)
+    teacher_agent = bcq.BCQ(2, 3, 2, 1.0, replace(bcq.BCQConfig(), hidden1=16, hidden2=16, vae_hidden=16))
+    teachers = tiMe.Teachers(teacher_agent.requires_grad_(False))
+    config = replace(SMALL, updates=1200, batch_per_task=64, generator_layers=2, generator_width=64,
+                     perturbation_layers=2, perturbation_width=64)
+    rng = np.random.default_rng(1)
+    wider = [{**b, "obs": 3.0 * rng.normal(size=b["obs"].shape)} for b in batches]
+    error = lambda noise: tiMe.fidelity(tiMe.train(batches, teachers, 1.0, replace(config, state_noise=noise)),  # noqa: E731
+                                        teachers, wider, batches, [0.0, 1.0])["mean"]["generator_error"]
+    exact, noisy = error(0.0), error(1.0)
+    print(exact, noisy)
+    assert noisy < 0.6 * exact
+    with pytest.raises(ValueError, match="state_noise"):
+        replace(config, state_noise=-0.1)
+
+
+def test_distance_to_data_counts_in_the_data_s_standard_deviations():
+    model = tiMe.TiMe(3, 1, 1.0, SMALL, bcq_heads=False)
+    model.transition_std[model.layout["obs"]] = torch.tensor([2.0, 2.0, 4.0])
+    data = 100.0 * np.arange(50)[:, None] * np.ones(3)  # states far apart: each one's nearest is itself
+    assert tiMe.distance_to_data(model, data[:5], data) == pytest.approx(0.0, abs=1e-5)
+    # one standard deviation off in every dimension
+    assert tiMe.distance_to_data(model, data[:5] + [2.0, -2.0, 4.0], data) == pytest.approx(1.0, rel=1e-5)
+
+
 def test_part_swap_agent_ranks_each_env_with_its_own_teacher():
     teacher_agent = bcq.BCQ(3, 2, 2, 1.0, replace(bcq.BCQConfig(), hidden1=16, hidden2=16, vae_hidden=16))
     teachers = tiMe.Teachers(teacher_agent.requires_grad_(False))
