@@ -184,9 +184,10 @@ def start_run(family: str | None, env_id: str | None, task_kwarg: str | None, ta
         if family is None and out is not None and (out / "config.json").is_file():
             run = pipeline.Run.open(out, device)
             # a resume goes on with the run's own settings: one asked for on top would be ignored
-            differ = {key: value for key, value in (asked or {}).items() if run.config.get(key) != value}
+            held_settings = {"precision": "fp32", "groups": 1, **run.config}  # as runs from before these were
+            differ = {key: value for key, value in (asked or {}).items() if held_settings.get(key) != value}
             if differ:
-                held = ", ".join(f"{key}={run.config.get(key)}" for key in differ)
+                held = ", ".join(f"{key}={held_settings.get(key)}" for key in differ)
                 options = " ".join(f"--{key}" for key in differ)
                 raise pipeline.BadInput(f"--out {out} holds a run with {held}; leave out {options} to resume it, "
                                         "or choose another folder")
