@@ -224,7 +224,8 @@ def phase_settings(preset: str, family: str, precision: str = "fp32") -> dict:
     return {
         "collect": asdict(replace(sac_config, **p["collect"])),
         "extract": {"teacher": teacher, "batch_sac": {
-            "updates": p["batch_sac_updates"], "sac": asdict(replace(sac_config, **p["batch_sac"]))}},
+            "updates": p["batch_sac_updates"], "sac": asdict(replace(sac_config, **p["batch_sac"]))},
+            "recent_fraction": p.get("recent_fraction", 1.0)},
         "distill": asdict(replace(tiMe.TiMeConfig(precision=precision), **p["distill"])),
         "evaluate": {"episodes": p["episodes"]},
     }
@@ -561,6 +562,8 @@ class Run:
             "device": device, "versions": versions(), "phases": phase_settings(preset, family, precision),
             **(extra or {}),
         }
+        if "imported" in config:  # the order of someone else's data says nothing of when it was gathered
+            config["phases"]["extract"]["recent_fraction"] = 1.0
         if out.exists() and not out.is_dir():
             raise BadInput(f"--out {out} exists and is not a folder")
         if out.is_dir() and any(p.name != ".lock" for p in out.iterdir()):  # a lock alone: nothing was written
@@ -1022,13 +1025,23 @@ def teachers_work(progress: Progress, description: str, teacher: dict, batches, 
     return {out: sac.agent_bytes(agent)}
 
 
+def recent(batch: dict[str, np.ndarray], fraction: float) -> dict[str, np.ndarray]:
+    """The last ``fraction`` of a batch's transitions: a collect buffer holds the collecting SAC's
+    whole history in the order it was gathered, its later part from the better policy."""
+    if fraction >= 1:
+        return batch
+    n = max(1, round(fraction * len(batch["rewards"])))
+    return {key: value[-n:] for key, value in batch.items()}
+
+
 @phase("extract")
 def extract(run: Run, progress: Progress) -> None:
-    """Phase 1: a teacher per MDP (BCQ; Batch SAC for the toy) and the Batch SAC baseline."""
+    """Phase 1: a teacher per MDP (BCQ; Batch SAC for the toy) and the Batch SAC baseline, on the
+    last ``recent_fraction`` of every batch (the teachers and both merged baselines alike)."""
     config = run.config
-    batches = run.buffers(progress)
-    _, _, max_action = run.spaces()
     settings = config["phases"]["extract"]
+    batches = [recent(b, settings.get("recent_fraction", 1.0)) for b in run.buffers(progress)]
+    _, _, max_action = run.spaces()
     teacher = settings["teacher"]
     description = f"extract: {'BCQ' if teacher['kind'] == 'bcq' else 'Batch SAC'} teachers"
     updates = teacher["bcq"]["updates"] if teacher["kind"] == "bcq" else teacher["updates"]

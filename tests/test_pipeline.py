@@ -192,6 +192,27 @@ def test_a_script_drives_a_phase_with_plain_progress_lines(tmp_path):
     assert lines[-1] == f"collect: already done in {run.path}"
 
 
+def test_phase_1_learns_from_the_later_part_of_each_buffer(smoke_run, tmp_path, monkeypatch):
+    batch = {"rewards": np.arange(10.0), "obs": np.arange(20.0).reshape(10, 2)}
+    later = pipeline.recent(batch, 0.5)
+    assert later["rewards"].tolist() == [5, 6, 7, 8, 9] and later["obs"][0].tolist() == [10, 11]
+    assert pipeline.recent(batch, 1.0) is batch and len(pipeline.recent(batch, 0.01)["rewards"]) == 1
+    # extract hands the teachers and the merged baseline the later half of every batch
+    run_path = tmp_path / "recent"
+    shutil.copytree(smoke_run, run_path)
+    config = json.loads((run_path / "config.json").read_text())
+    config["phases"]["extract"]["recent_fraction"] = 0.5
+    (run_path / "config.json").write_text(json.dumps(config))
+    (run_path / "phases.json").write_text(json.dumps({"collect": {"wall_s": 1}}))
+    trained_on = []  # the batch sizes of every Batch SAC trained: the toy's teachers, then the merged baseline
+    original = pipeline.train_batch_sac
+    monkeypatch.setattr(pipeline, "train_batch_sac", lambda progress, description, batches, *a, **kw: (
+        trained_on.append([len(b["rewards"]) for b in batches]), original(progress, description, batches, *a, **kw))[1])
+    pipeline.extract(pipeline.Run.open(run_path, "cpu"), pipeline.PrintProgress(lambda _: None))
+    sizes = [len(np.load(run_path / "buffers" / f"task_{k:02d}.npz")["rewards"]) for k in range(config["mdps"])]
+    assert trained_on == [[round(n / 2) for n in sizes], [sum(round(n / 2) for n in sizes)]]
+
+
 def test_distill_writes_each_loss_curve_and_what_it_kept_of_the_teachers(smoke_run, halfcheetah_smoke):
     for run, heads in ((smoke_run, []), (halfcheetah_smoke[0], ["generator", "perturbation"])):
         config = json.loads((run / "config.json").read_text())
