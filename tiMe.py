@@ -85,7 +85,7 @@ class TiMeConfig:
                                               "embedding that starts every test episode)")
     state_noise: float = _doc(0.0, "Gaussian noise, in the data's standard deviations per observation "
                                    "dimension, added to the states at which G_S and xi_S are fitted to their "
-                                   "teachers (not in the paper, and off in every preset: 0.3 on halfcheetah lost return)")
+                                   "teachers (not in the paper; off in every preset: 0.3 on halfcheetah lost return)")
     shooting_candidates: int = _doc(100, "random actions per step when acting by random shooting")
     act_candidates: int = _doc(10, "G_S proposals per step when acting BCQ's way")
     phi: float = _doc(0.05, "largest perturbation of xi_S, as a fraction of the action range "
