@@ -46,7 +46,7 @@ def main() -> None:
     env_kwargs = [{config["parameter"]: t} for t in tasks]
     seed = run.seed("teachers")
     chosen = [batches[k] for k in args.tasks]
-    recent = [{key: value[-round(args.recent * len(b["rewards"])):] for key, value in b.items()} for b in chosen]
+    recent = [pipeline.recent(b, args.recent) for b in chosen]
     result = {"run": str(args.run), "date": datetime.date.today().isoformat(), "threads": torch.get_num_threads(),
               "tasks": tasks, "recent": args.recent, "episodes": args.episodes}
     for name, data in (("whole buffer", chosen), (f"last {args.recent:g}", recent)):
