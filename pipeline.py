@@ -1392,8 +1392,8 @@ def diagnosis(run: Run, model: tiMe.TiMe, teachers: tiMe.Teachers, batches: list
     return result
 
 
-VISIT_COLUMNS = ("distance_to_data", "generator_error", "generator_teacher_to_average", "perturbation_error",
-                 "perturbation_size", "q_agreement", "q_regret")
+VISIT_COLUMNS = ("distance_to_data", "generator_error", "generator_teacher_to_average", "generator_spread",
+                 "generator_teacher_spread", "perturbation_error", "perturbation_size", "q_agreement", "q_regret")
 
 
 def fidelity_at_visits(model: tiMe.TiMe, teachers: tiMe.Teachers, batches: list[dict[str, np.ndarray]],

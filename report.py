@@ -498,6 +498,8 @@ FIDELITY_COLUMNS = [
     ("q_agreement_empty_context", "same pick, zero embedding", "{:.2f}"),
     ("generator_error", "|G_S - G_j|²", "{:.3g}"),
     ("generator_teacher_to_average", "|G_j - mean G|²", "{:.3g}"),
+    ("generator_spread", "G_S spread over z", "{:.3g}"),
+    ("generator_teacher_spread", "G_j spread over z", "{:.3g}"),
     ("perturbation_error", "|xi_S - xi_j|²", "{:.3g}"),
     ("perturbation_size", "|xi_j|²", "{:.3g}"),
 ]
@@ -568,6 +570,7 @@ def diagnosis_table(run: Path) -> Table | None:
 
 VISIT_COLUMNS = [("tasks", "tasks", "{:d}"), ("distance_to_data", "distance to data (stds)", "{:.2f}")] + [
     column for column in FIDELITY_COLUMNS if column[0] in ("generator_error", "generator_teacher_to_average",
+                                                           "generator_spread", "generator_teacher_spread",
                                                            "perturbation_error", "perturbation_size",
                                                            "q_agreement", "q_regret")]
 

@@ -61,6 +61,16 @@ class TiMeConfig:
     lr: float = _doc(3e-4, "Adam learning rate")
     cosine_decay: bool = _doc(False, "anneal the learning rate to zero over the updates (cosine)")
     context_size: int = _doc(1, "transitions in a context, for training and at test time")
+    window_context_fraction: float = _doc(0.0, "share of training contexts drawn as a test episode builds "
+                                               "them: the up to context_size transitions just before the "
+                                               "sampled one in its episode of the batch, none at an episode's "
+                                               "first step (not in the paper, which draws every context from "
+                                               "anywhere in the MDP's batch; off in every preset: with 8-transition "
+                                               "contexts on halfcheetah it did not lift tiMe as tested)")
+    varied_context_size: bool = _doc(False, "train on contexts of every size from 1 to context_size, as many of "
+                                            "each, as a test episode's context grows over its first steps "
+                                            "(not in the paper, whose contexts are of one size; off in every "
+                                            "preset: it did not lift tiMe as tested on halfcheetah)")
     embedding_dim: int = _doc(32, "size of the inferred MDP embedding M")
     encoder_layers: int = _doc(1, "hidden layers of the set encoder f")
     encoder_width: int = _doc(256, "width of f's hidden layers")
@@ -102,6 +112,8 @@ class TiMeConfig:
             raise ValueError(f"ranking_candidates must be at least 2 (it ranks them), got {self.ranking_candidates}")
         if self.state_noise < 0:
             raise ValueError(f"state_noise must be at least 0, got {self.state_noise}")
+        if not 0 <= self.window_context_fraction <= 1:
+            raise ValueError(f"window_context_fraction must be in [0, 1], got {self.window_context_fraction}")
         if not 0 <= self.holdout_fraction < 1:
             raise ValueError(f"holdout_fraction must be in [0, 1), got {self.holdout_fraction}")
 
@@ -302,6 +314,12 @@ class ContextSampler:
         self.layout = transition_layout(self.obs_dim, self.act_dim)
         self.transitions = torch.cat([data["obs"], data["actions"], data["rewards"], data["next_obs"]], -1)
         self.teacher_q = None if teachers is None else self.teacher_values(teachers)
+        # how many transitions of its own episode precede each one in its batch (the data's order)
+        ended = (data["terminations"] + data["truncations"]).squeeze(-1) > 0
+        starts = torch.ones_like(ended)
+        starts[:, 1:] = ended[:, :-1]
+        steps = torch.arange(ended.shape[1], device=device).expand_as(ended)
+        self.steps_into_episode = steps - torch.where(starts, steps, 0).cummax(1).values
 
     @torch.no_grad()
     def teacher_values(self, teachers: Teachers, chunk: int = 8192) -> torch.Tensor:
@@ -309,15 +327,25 @@ class ContextSampler:
         return torch.cat([teachers.q(obs[:, i:i + chunk], actions[:, i:i + chunk])
                           for i in range(0, obs.shape[1], chunk)], 1)
 
-    def sample(self, batch_per_task: int, context_size: int) -> dict[str, torch.Tensor]:
+    def sample(self, batch_per_task: int, context_size: int, window_fraction: float = 0.0) -> dict[str, torch.Tensor]:
+        """``batch_per_task`` transitions of every MDP, each with a context of ``context_size`` others
+        from the same batch, drawn anywhere in it; or, for a ``window_fraction`` share of them, the
+        ones just before it in its episode, newest first, as at test, with ``context_mask`` marking
+        those that exist."""
         k, b, c = self.k, batch_per_task, context_size
         rows = torch.arange(k, device=self.device)
         idx = (torch.rand(k, b, device=self.device) * self.sizes[:, None]).long()
+        picked = self.transitions[rows[:, None], idx]
+        batch = {part: picked[..., where] for part, where in self.layout.items()}
         # The context excludes the transition itself: draw among the other size-1 and skip it.
         ctx = (torch.rand(k, b, c, device=self.device) * (self.sizes[:, None, None] - 1)).long()
         ctx = ctx + (ctx >= idx[..., None]).long()
-        picked = self.transitions[rows[:, None], idx]
-        batch = {part: picked[..., where] for part, where in self.layout.items()}
+        if window_fraction > 0:
+            back = torch.arange(1, c + 1, device=self.device)
+            window = (torch.rand(k, b, 1, device=self.device) < window_fraction)
+            ctx = torch.where(window, (idx[..., None] - back).clamp(min=0), ctx)
+            exists = back <= self.steps_into_episode[rows[:, None], idx][..., None]
+            batch["context_mask"] = (exists | ~window).float()
         batch["context"] = self.transitions[rows[:, None, None], ctx]
         if self.teacher_q is not None:
             batch["teacher_q"] = self.teacher_q[rows[:, None], idx]
@@ -342,6 +370,23 @@ def teacher_candidates(teachers: Teachers, obs: torch.Tensor, max_action: float)
     return (candidates + teachers.perturbation(obs, candidates)).clamp(-max_action, max_action)
 
 
+def context_mask(config: TiMeConfig, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    """Which entries of each training context f sees: [K * B, C], 1 for seen. A test episode starts
+    from the zero embedding of an empty context and its context grows by one transition a step;
+    optionally train on empty contexts too (``empty_context_fraction``), so that Q_S learns what the
+    zero embedding means (the value averaged over the train MDPs), and on contexts of every size
+    (``varied_context_size``). The sampler's ``context_mask`` leaves out what a window lacks."""
+    k, b, c = batch["context"].shape[:3]
+    device = batch["context"].device
+    mask = (torch.rand(k * b, 1, device=device) >= config.empty_context_fraction).float().expand(-1, c)
+    if "context_mask" in batch:
+        mask = mask * batch["context_mask"].reshape(k * b, c)
+    if config.varied_context_size:
+        size = torch.randint(1, c + 1, (k * b, 1), device=device)
+        mask = mask * (torch.arange(c, device=device) < size).float()
+    return mask
+
+
 def loss_terms(model: TiMe, teachers: Teachers, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """The terms of L in Algorithm 1, each a mean over the minibatch (values and predictions of
     s', r in standardised units). Q_j(s, a) comes from ``batch["teacher_q"]`` where the sampler
@@ -350,11 +395,8 @@ def loss_terms(model: TiMe, teachers: Teachers, batch: dict[str, torch.Tensor]) 
     flat = lambda x: x.reshape(k * b, -1)  # noqa: E731
     obs, actions = flat(batch["obs"]), flat(batch["actions"])
     context = batch["context"].reshape(k * b, *batch["context"].shape[2:])
-    # Test episodes start from the zero embedding of an empty context; optionally train on it
-    # too, so that Q_S learns what it means (the value averaged over the train MDPs).
-    keep = (torch.rand(k * b, 1, device=obs.device) >= model.config.empty_context_fraction).float()
     with model.autocast():
-        embedding = model.embed(context, keep.expand(-1, context.shape[1]))
+        embedding = model.embed(context, context_mask(model.config, batch))
         next_obs_hat, reward_hat = model.predict_normalized(obs, actions, embedding)
         with torch.no_grad():
             teacher_q = batch["teacher_q"] if "teacher_q" in batch else teachers.q(batch["obs"], batch["actions"])
@@ -420,7 +462,8 @@ def train(batches: list[dict[str, np.ndarray]], teachers: Teachers, max_action: 
     first = 1 if resume is None else sac.restore_training_state(parts, resume) + 1
     start, sums, since = time.perf_counter(), None, 0
     for update in range(first, config.updates + 1):
-        terms = loss_terms(model, teachers, sampler.sample(config.batch_per_task, config.context_size))
+        terms = loss_terms(model, teachers, sampler.sample(config.batch_per_task, config.context_size,
+                                                                 config.window_context_fraction))
         loss = terms["q"]
         for name, term in terms.items():
             if name != "q":
@@ -468,7 +511,10 @@ def fidelity(model: TiMe, teachers: Teachers, held_out: list[dict[str, np.ndarra
       teachers' G_i(s, z) and ``generator_teacher_to_average`` that of G_j itself (a G_S that ignored
       M would match the average: its error to its teacher would be the last figure);
       ``perturbation_error`` of xi_S(s, a, M) against xi_j(s, a) at a = G_j(s, z), against
-      ``perturbation_size``, the mean squared size of xi_j;
+      ``perturbation_size``, the mean squared size of xi_j; ``generator_spread`` the variance of
+      G_S(s, z, M) over the candidates' z at a state (summed over action dimensions), against
+      ``generator_teacher_spread``, that of G_j(s, z): a G_S that ignores z proposes one action
+      however many candidates acting draws;
     - ``probe``: a least-squares line from the embedding M to the task value, its R² on these
       buffer contexts and its weights (``report`` applies them to the evaluation's embeddings).
     """
@@ -513,10 +559,14 @@ def fidelity(model: TiMe, teachers: Teachers, held_out: list[dict[str, np.ndarra
         student = model.generate(obs, z, embedding)
         distance = lambda x, y: (x - y).pow(2).sum(-1).mean(-1)  # noqa: E731
         teacher_perturbation = teachers.perturbation(obs, own)
+        latents = bcq.sample_latent((k, s * n, model.latent_dim), device)
+        spread_over_z = lambda x: x.view(k, s, n, -1).var(2).sum(-1).mean(-1)  # noqa: E731
         per_task.update({
             "generator_error": distance(student, own),
             "generator_error_to_average": distance(student, average),
             "generator_teacher_to_average": distance(own, average),
+            "generator_spread": spread_over_z(model.generate(repeat(obs), latents, repeat(embedding))),
+            "generator_teacher_spread": spread_over_z(teachers.generate(repeat(obs), latents)),
             "perturbation_error": distance(model.perturbation(obs, own, embedding), teacher_perturbation),
             "perturbation_size": teacher_perturbation.pow(2).sum(-1).mean(-1),
         })

@@ -30,7 +30,7 @@ import pipeline  # noqa: E402
 import tiMe  # noqa: E402
 
 HEADLINE = ("q_agreement", "q_regret", "q_ranking_error", "generator_error", "generator_teacher_to_average",
-            "perturbation_error", "perturbation_size")
+            "generator_spread", "generator_teacher_spread", "perturbation_error", "perturbation_size")
 
 
 def main() -> None:
@@ -39,6 +39,8 @@ def main() -> None:
     parser.add_argument("--recipe", nargs=2, action="append", metavar=("NAME", "JSON"), required=True)
     parser.add_argument("--episodes", type=int, default=1, help="episodes per train task in the diagnosis")
     parser.add_argument("--out", type=Path, default=None, help="JSON lines file to append each result to")
+    parser.add_argument("--save", type=Path, default=None,
+                        help="folder to keep each recipe's model and diagnosis in (NAME.safetensors, NAME.json)")
     args = parser.parse_args()
     run = pipeline.Run.open(args.run, "cpu")
     batches = run.buffers()
@@ -71,6 +73,10 @@ def main() -> None:
         for row in result["fidelity_at_visits"]:
             print(f"   {row['states']:<32} {row['tasks']:3d} tasks: distance to data {row['distance_to_data']:.2f}, "
                   f"|G_S - G_j|² {row['generator_error']:.3g}, Q_S picks Q_j's action {row['q_agreement']:.2f}")
+        if args.save:
+            args.save.mkdir(parents=True, exist_ok=True)
+            tiMe.save_model(model, args.save / f"{name}.safetensors")
+            (args.save / f"{name}.json").write_text(json.dumps(diagnosis))
         if args.out:
             with open(args.out, "a") as f:
                 f.write(json.dumps(result) + "\n")

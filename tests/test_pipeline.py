@@ -226,6 +226,7 @@ def test_distill_writes_each_loss_curve_and_what_it_kept_of_the_teachers(smoke_r
         assert [row["task"] for row in kept["per_task"]] == pytest.approx(config["train_tasks"])
         keys = {"q_agreement", "q_regret", "q_error", "q_ranking_error", "q_spread", "q_agreement_empty_context",
                 "q_buffer_rmse"} | ({"generator_error", "generator_error_to_average", "generator_teacher_to_average",
+                                     "generator_spread", "generator_teacher_spread",
                                      "perturbation_error", "perturbation_size"} if heads else set())
         assert set(kept["mean"]) == keys
         assert 0 <= kept["mean"]["q_agreement"] <= 1 and kept["mean"]["q_spread"] > 0

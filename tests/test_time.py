@@ -115,6 +115,60 @@ def test_precomputed_teacher_values_equal_the_ones_computed_on_the_fly():
     np.testing.assert_allclose(batch["rewards"][1, 0, 0].item(), batches[1]["rewards"][row], rtol=1e-6)
 
 
+def test_window_contexts_are_the_episode_s_transitions_just_before_as_at_test():
+    """With window contexts, a context holds what a test episode's context would hold at that step:
+    the transitions just before the sampled one in its own episode, newest first, and none at an
+    episode's first step. Here the observation is the transition's index in its batch and episodes
+    end at index 3 (a termination) and 7 (a truncation)."""
+    n = 12
+    terminations, truncations = np.zeros(n), np.zeros(n)
+    terminations[3], truncations[7] = 1, 1
+    batch = {"obs": np.arange(n, dtype=float)[:, None], "actions": np.zeros((n, 1)), "rewards": np.zeros(n),
+             "next_obs": np.arange(1, n + 1, dtype=float)[:, None], "terminations": terminations,
+             "truncations": truncations}
+    torch.manual_seed(0)
+    sample = tiMe.ContextSampler([batch]).sample(200, 3, window_fraction=1.0)
+    for i, context, mask in zip(sample["obs"][0, :, 0].long().tolist(), sample["context"][0, :, :, 0],
+                                sample["context_mask"][0]):
+        step = i % 4  # episodes start at 0, 4 and 8
+        assert mask.tolist() == [1.0] * min(step, 3) + [0.0] * (3 - min(step, 3))
+        assert context[: min(step, 3)].tolist() == [float(i - 1 - back) for back in range(min(step, 3))]
+    assert set(sample["obs"][0, :, 0].long().tolist()) == set(range(n))
+    # an episode's first transition has the empty context, whose embedding is zero
+    model = tiMe.TiMe(1, 1, 1.0, SMALL, bcq_heads=False)
+    first = sample["obs"][0, :, 0] % 4 == 0
+    embedding = model.embed(sample["context"][0, first], sample["context_mask"][0, first])
+    assert first.any() and torch.count_nonzero(embedding) == 0
+
+
+def test_training_contexts_come_in_the_sizes_a_test_episode_meets():
+    """empty_context_fraction empties that share of the contexts, varied_context_size keeps the
+    first 1 to C entries of each, as many of every size, and a window's missing entries stay out."""
+    torch.manual_seed(0)
+    c, n = 4, 40_000
+    batch = {"context": torch.zeros(1, n, c, 3)}
+    sizes = lambda **change: tiMe.context_mask(replace(SMALL, **change), batch).sum(1)  # noqa: E731
+    assert (sizes() == c).all()
+    assert (sizes(empty_context_fraction=0.1) == 0).float().mean().item() == pytest.approx(0.1, abs=0.01)
+    counts = torch.bincount(sizes(varied_context_size=True).long(), minlength=c + 1) / n
+    assert counts[0] == 0 and counts[1:].tolist() == pytest.approx([1 / c] * c, abs=0.01)
+    mask = tiMe.context_mask(replace(SMALL, varied_context_size=True), batch)
+    assert (mask[:, 1:] <= mask[:, :-1]).all()  # the newest entries first, as a test context holds them
+    window = torch.ones(1, n, c)
+    window[0, : n // 2, 2:] = 0  # the first half's episodes began two steps ago
+    batch["context_mask"] = window
+    assert (sizes()[: n // 2] == 2).all() and (sizes()[n // 2:] == c).all()
+    # with half the contexts drawn as windows, the others are drawn anywhere and full
+    episode = {"obs": np.zeros((100, 1)), "actions": np.zeros((100, 1)), "rewards": np.zeros(100),
+               "next_obs": np.zeros((100, 1)), "terminations": np.zeros(100), "truncations": np.zeros(100)}
+    episode["truncations"][[49, 99]] = 1
+    half = tiMe.ContextSampler([episode]).sample(n // 10, c, window_fraction=0.5)["context_mask"]
+    # a window lacks entries at the first c steps of each 50-step episode
+    assert (half.sum(-1) < c).float().mean().item() == pytest.approx(0.5 * c / 50, abs=0.01)
+    with pytest.raises(ValueError, match="window_context_fraction"):
+        replace(SMALL, window_context_fraction=1.5)
+
+
 def test_acting_settings_leave_the_distillation_unchanged():
     """The ranking loss draws its own number of the teachers' candidates: how many proposals tiMe
     ranks when it acts (a setting chosen after distilling) must not change what it learns."""
@@ -146,7 +200,8 @@ def test_holdout_split_is_disjoint_complete_and_never_empty():
 def test_fidelity_sees_a_generator_conditioned_on_the_mdp():
     """Teachers that differ only by task (three random BCQ members) on the toy's random walks, whose
     rewards give the goal away: G_S must match its own teacher far better than the task-averaged one,
-    and the embedding must carry the task. An untrained tiMe must not pass the same checks."""
+    keep the spread of its proposals over z, and the embedding must carry the task. An untrained
+    tiMe must not pass the same checks."""
     goals = [0.0, np.pi / 2, np.pi]
     batches = [random_walks(g, 40, seed=0) for g in goals]
     teacher_agent = bcq.BCQ(3, 2, 2, 1.0, replace(bcq.BCQConfig(), hidden1=32, hidden2=32, vae_hidden=32))
@@ -167,6 +222,12 @@ def test_fidelity_sees_a_generator_conditioned_on_the_mdp():
                                                             if "mean" in k or "std" in k}})
     baseline = tiMe.fidelity(untrained, teachers, held_out, train, goals, seed=0)["mean"]
     assert baseline["generator_error"] > mean["generator_teacher_to_average"]
+    # G_S keeps its teachers' spread over the latent z, and one blind to z proposes a single action
+    assert 0.5 * mean["generator_teacher_spread"] < mean["generator_spread"] < 2 * mean["generator_teacher_spread"]
+    with torch.no_grad():
+        model.super_generator[0].weight[:, 2:2 + model.latent_dim] = 0  # its inputs are (s, z, M)
+    blind = tiMe.fidelity(model, teachers, held_out, train, goals, seed=0)["mean"]
+    assert blind["generator_spread"] < 1e-10 < mean["generator_teacher_spread"] == blind["generator_teacher_spread"]
 
 
 def test_state_noise_fits_the_proposers_beyond_the_data_s_states():
