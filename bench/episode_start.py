@@ -5,10 +5,10 @@ steps and another for the rest, on a run's train tasks.
 MDP in a state the teacher recovers from. "the teacher, then tiMe": if tiMe earns the teacher's
 return once the teacher has started the episode, what tiMe lacks is the start. tiMe keeps building
 its context from every transition, the teacher's included. 2 episodes per task from the diagnose
-phase's seed; the returns of the tasks in ``--band`` are printed one by one. Only train tasks:
+phase's seed (or ``--seed``); the returns of the tasks in ``--band`` are printed one by one. Only train tasks:
 nothing here looks at a test task. Reads the run folder, writes nothing.
 
-    python bench/episode_start.py RUN [--model FILE] [--steps 10 30 100] [--band 0.7 0.95]
+    python bench/episode_start.py RUN [--model FILE] [--steps 10 30 100] [--band 0.7 0.95] [--seed S]
 """
 
 from __future__ import annotations
@@ -54,12 +54,14 @@ def main() -> None:
     parser.add_argument("--steps", type=int, nargs="+", default=[10, 30, 100])
     parser.add_argument("--band", type=float, nargs=2, default=[0.7, 0.95], help="tasks to show one by one")
     parser.add_argument("--episodes", type=int, default=2)
+    parser.add_argument("--seed", type=int, default=None, help="the rollouts' seed (default: the diagnose phase's)")
     args = parser.parse_args()
     run = pipeline.Run.open(args.run, "cpu")
     model = (tiMe.load_model(args.model) if args.model
              else run.weights("model", "model/time.safetensors", tiMe.load_model))
     teachers = run.weights("teachers", "teachers/teachers.safetensors", tiMe.load_teachers, run.config["mdps"])
-    config, seed = run.config, run.seed("diagnose")
+    config = run.config
+    seed = run.seed("diagnose") if args.seed is None else args.seed
     tasks = np.asarray(config["train_tasks"])
     rows, band = list(range(len(tasks))), (tasks > args.band[0]) & (tasks < args.band[1])
     env_kwargs = [{config["parameter"]: t} for t in tasks]
