@@ -584,9 +584,11 @@ def visits_table(run: Path) -> Table | None:
                   caption="the states of each policy's first episode on every train task (tiMe as tested), "
                           "against the held-out transitions; distance to data: to the nearest train state of "
                           "the MDP, in the data's standard deviations per dimension")
+    rows = diagnosis["fidelity_at_visits"]
+    columns = [c for c in VISIT_COLUMNS if c[0] in rows[0]]  # a run diagnosed before a measure existed lacks it
     table.add_column("states")
-    for _, title, _ in VISIT_COLUMNS:
+    for _, title, _ in columns:
         table.add_column(title, justify="right")
-    for row in diagnosis["fidelity_at_visits"]:
-        table.add_row(row["states"], *(fmt.format(row[key]) for key, _, fmt in VISIT_COLUMNS))
+    for row in rows:
+        table.add_row(row["states"], *(fmt.format(row[key]) for key, _, fmt in columns))
     return table

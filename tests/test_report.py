@@ -131,6 +131,22 @@ def test_failure_split_separates_stalled_tasks_from_the_rest(tmp_path):
     assert tested.split()[-2:] == ["0.33", "0.95"]
 
 
+def test_visits_table_reports_a_diagnosis_made_before_a_measure_existed(tmp_path):
+    """A run diagnosed before generator_spread was measured still reports, without that column."""
+    run = fabricated_run(tmp_path / "run")
+    old = {"states": "tiMe's visits", "tasks": 3, "distance_to_data": 0.3, "generator_error": 0.5,
+           "generator_teacher_to_average": 0.6, "perturbation_error": 0.004, "perturbation_size": 0.01,
+           "q_agreement": 0.13, "q_regret": 0.8}
+    diagnosis = {"tasks": TRAIN, "episodes": 2, "rows": [], "fidelity_at_visits": [old]}
+    (run / "eval" / "diagnosis.json").write_text(json.dumps(diagnosis))
+    titles = [column.header for column in report.visits_table(run).columns]
+    assert "|G_S - G_j|²" in titles and "G_S spread over z" not in titles
+    diagnosis["fidelity_at_visits"] = [{**old, "generator_spread": 0.03, "generator_teacher_spread": 0.12}]
+    (run / "eval" / "diagnosis.json").write_text(json.dumps(diagnosis))
+    titles = [column.header for column in report.visits_table(run).columns]
+    assert "G_S spread over z" in titles and "G_j spread over z" in titles
+
+
 def test_embedding_pc1_is_monotone_only_where_the_embedding_follows_the_task(tmp_path):
     run = fabricated_run(tmp_path / "a")
     pc1 = report.embedding_pc1(run)
