@@ -533,10 +533,11 @@ def fidelity(model: TiMe, teachers: Teachers, held_out: list[dict[str, np.ndarra
 
     n = model.config.act_candidates if teachers.is_bcq else model.config.shooting_candidates
     repeat = lambda x: x.repeat_interleave(n, dim=1)  # noqa: E731  [K, S, .] -> [K, S * n, .]
-    candidates = teacher_candidates(teachers, repeat(obs), model.max_action)
-    teacher_values = teachers.q(repeat(obs), candidates).view(k, s, n)
-    student_values = model.q(repeat(obs), candidates, repeat(embedding)).view(k, s, n)
-    empty_values = model.q(repeat(obs), candidates, torch.zeros_like(repeat(embedding))).view(k, s, n)
+    obs_n, embedding_n = repeat(obs), repeat(embedding)
+    candidates = teacher_candidates(teachers, obs_n, model.max_action)
+    teacher_values = teachers.q(obs_n, candidates).view(k, s, n)
+    student_values = model.q(obs_n, candidates, embedding_n).view(k, s, n)
+    empty_values = model.q(obs_n, candidates, torch.zeros_like(embedding_n)).view(k, s, n)
     spread = teacher_values.std(-1).mean(-1)  # [K]
     best, picked = teacher_values.argmax(-1), student_values.argmax(-1)
     regret = teacher_values.max(-1).values - teacher_values.gather(-1, picked[..., None]).squeeze(-1)
@@ -565,8 +566,8 @@ def fidelity(model: TiMe, teachers: Teachers, held_out: list[dict[str, np.ndarra
             "generator_error": distance(student, own),
             "generator_error_to_average": distance(student, average),
             "generator_teacher_to_average": distance(own, average),
-            "generator_spread": spread_over_z(model.generate(repeat(obs), latents, repeat(embedding))),
-            "generator_teacher_spread": spread_over_z(teachers.generate(repeat(obs), latents)),
+            "generator_spread": spread_over_z(model.generate(obs_n, latents, embedding_n)),
+            "generator_teacher_spread": spread_over_z(teachers.generate(obs_n, latents)),
             "perturbation_error": distance(model.perturbation(obs, own, embedding), teacher_perturbation),
             "perturbation_size": teacher_perturbation.pow(2).sum(-1).mean(-1),
         })

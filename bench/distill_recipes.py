@@ -27,6 +27,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import pipeline  # noqa: E402
+import sac  # noqa: E402
 import tiMe  # noqa: E402
 
 HEADLINE = ("q_agreement", "q_regret", "q_ranking_error", "generator_error", "generator_teacher_to_average",
@@ -76,7 +77,7 @@ def main() -> None:
         if args.save:
             args.save.mkdir(parents=True, exist_ok=True)
             tiMe.save_model(model, args.save / f"{name}.safetensors")
-            (args.save / f"{name}.json").write_text(json.dumps(diagnosis))
+            sac.write_atomic(args.save / f"{name}.json", json.dumps(diagnosis).encode())
         if args.out:
             with open(args.out, "a") as f:
                 f.write(json.dumps(result) + "\n")
