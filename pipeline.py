@@ -97,6 +97,15 @@ TOY_DISTILL = dict(lr=1e-3, cosine_decay=True, batch_per_task=128, empty_context
 # tested 0.75 -> 0.88; BENCHMARKS.md, "halfcheetah-29 under the new default"). Its SAC and BCQ updates
 # run in bf16 where the hardware has bf16 matrix units (``--precision auto``): fp32 would not fit the
 # 90 minutes. The oracle always gets the collect phase's budget.
+# Phase 1 and the distillation read only the later half of each buffer (``recent_fraction`` 0.5):
+# the collecting SAC learns to run after 30-40k of its 60k steps, and BCQ on the whole buffer stands
+# at targets where the SAC ran. On seed 1's buffers (train tasks, diagnose seed) the teachers' return
+# went from -74.6 to -48.4. Distilled on the whole buffers, at states those teachers never learnt
+# from, tiMe kept 0.83 of them even told its MDP (the buffer embedding); distilled on their own half,
+# 0.96, and the middle band runs. Acting, it then infers its MDP from every transition of the episode
+# so far (``test_context`` "episode") rather than the last: over 4 rollout seeds tiMe as tested earns
+# -65.8 against -70.6 on the last transition, and -82.1 under the old default (BENCHMARKS.md,
+# "halfcheetah-29: the teachers' data, and acting on the whole episode").
 # Acting, tiMe ranks 100 of G_S's proposals per step instead of BCQ's 10: in the middle of the
 # velocity interval G_S only sometimes proposes actions that run, and with 10 the cheetah stood on
 # 0.17 / 0.17 / 0.10 of the train tasks of seeds 0-2, with 100 on 0.10 / 0.07 / 0.10 (tiMe vs its
@@ -112,9 +121,16 @@ HALFCHEETAH_DISTILL = dict(ranking_loss=True, updates=20_000, batch_per_task=16,
 # spread from their average: 0.27) and its candidates, even ranked by the teachers' own Q_j, lost
 # a quarter of the return (diagnosis 0.77; tiMe as tested 0.74). With this recipe: 0.026, 0.99 and
 # 0.96 (seed 0, train tasks only; bench/distill_recipes.py, BENCHMARKS.md "hopper: the distillation
-# its diagnosis asked for"). The distill takes about 11 minutes instead of 1.5.
+# its diagnosis asked for"). The distill takes about 11 minutes instead of 1.5. At test tiMe acts
+# on every transition of the episode so far (``test_context`` "episode"), not on the last one: f
+# pools by a mean, so this is the many-transition context of the diagnosis's "tiMe, buffer
+# embedding", grown from its own transitions. On the three seeds' train tasks (3 rollout seeds
+# each; bench/test_context.py, BENCHMARKS.md "halfcheetah-29: the teachers' data, and acting on the
+# whole episode") tiMe vs its teachers went
+# from 0.99 / 0.93 / 0.99 to 1.07 / 1.08 / 1.05, and tasks below halfway from random to the teacher
+# from 13 of 144 to none.
 HOPPER_DISTILL = dict(ranking_loss=True, updates=20_000, batch_per_task=16, lr=1e-3, cosine_decay=True,
-                      empty_context_fraction=0.1)
+                      empty_context_fraction=0.1, test_context="episode")
 # The thermostat (4 observations, 1 action, 96-step days) under 10 minutes on a 2-core CPU: SAC 64
 # wide, 8k env steps per building (83 days: its episodes are short and its optimum is almost a
 # function of the current observation), half an update per step; BCQ teachers 64 wide (VAE 64)
@@ -165,7 +181,7 @@ PRESETS: dict[str, dict[str, dict]] = {
             teacher=dict(hidden1=128, hidden2=128, vae_hidden=128, updates=20_000),
             batch_sac=dict(hidden=128), batch_sac_updates=10_000,
             distill=dict(HALFCHEETAH_DISTILL, embedding_dim=64, encoder_layers=2, encoder_width=128, q_layers=3,
-                         q_width=128), episodes=2, precision="bf16"),
+                         q_width=128, test_context="episode"), episodes=2, precision="bf16", recent_fraction=0.5),
         "thermostat": THERMOSTAT_DEFAULT,
     },
     "paper": {
@@ -193,9 +209,16 @@ PRESETS: dict[str, dict[str, dict]] = {
 }
 # halfcheetah-mass is halfcheetah's robot with one reward for every MDP: it takes halfcheetah's
 # budgets and recipe at every preset, for the same reasons (the comments above). Its distillation
-# recipe (ranking loss, 20k updates) was chosen on the velocity family and is not re-tuned here.
+# recipe (ranking loss, 20k updates) was chosen on the velocity family and is not re-tuned here;
+# at `default` it keeps the whole buffers (the later half was not measured on this family) and the
+# last transition as its context at test: acting on the whole episode lowered tiMe vs its teachers
+# on its train tasks from 1.04 / 1.01 / 1.11 to 0.94 / 1.00 / 1.07 on its three seeds (3 rollout
+# seeds each), and raised the tasks below halfway from random to the teacher from 3 of 144 to 14.
 for _preset in PRESETS:
     PRESETS[_preset]["halfcheetah-mass"] = PRESETS[_preset]["halfcheetah"]
+PRESETS["default"]["halfcheetah-mass"] = dict(
+    PRESETS["default"]["halfcheetah"], recent_fraction=1.0,
+    distill=dict(PRESETS["default"]["halfcheetah"]["distill"], test_context="recent"))
 # A family from any gymnasium env (``bmrl run --env-id``) gets budgets nobody measured on that env:
 # the thermostat's, the smallest measured ones that learn a control task (64-wide networks, 8k env
 # steps per MDP; 10 minutes for 8 MDPs of 96-step episodes on a 2-core CPU), and at `paper` the
@@ -509,6 +532,10 @@ def checked(read, *args):
         raise BadInput(str(e).splitlines()[0]) from None
 
 
+# What tiMe.TiMeConfig holds for acting, not for training: read from config.json at every evaluation.
+ACTING = ("act_candidates", "shooting_candidates", "test_context")
+
+
 class Run:
     """A run folder: its config, its done marks (``phases.json``) and the files the phases share.
     ``checkpoint_every_s`` is how often a long training inside a phase saves its state."""
@@ -711,6 +738,24 @@ class Run:
             batches.append(batch)
         return batches
 
+    def teacher_batches(self, progress: Progress | None = None,
+                        fraction: float | None = None) -> list[dict[str, np.ndarray]]:
+        """What the teachers learn from and tiMe distils them on: the last ``recent_fraction`` of
+        every batch (phase 1's setting, unless ``fraction`` is given). The distillation reads the
+        same transitions as its teachers: elsewhere their values and proposals are guesses it would
+        be fitted to."""
+        if fraction is None:
+            fraction = self.config["phases"]["extract"].get("recent_fraction", 1.0)
+        return [recent(batch, fraction) for batch in self.buffers(progress)]
+
+    def distilled_batches(self, progress: Progress | None = None) -> list[dict[str, np.ndarray]]:
+        """The batches the run's model was distilled on, its held-out share among them, as
+        model/fidelity.json records; whole ones for a model distilled before that record, when the
+        distillation read every batch whole whatever phase 1 read."""
+        kept = read_json(self.path / "model" / "fidelity.json", "the distill phase's record",
+                         "re-run `bmrl distill`") or {}
+        return self.teacher_batches(progress, kept.get("recent_fraction", 1.0))
+
     def weights(self, name: str, file: str, load, k: int | None = None):
         """A weights file of the run, checked against the run's env and (given ``k``) its number of agents."""
         obs_dim, act_dim, _ = self.spaces()
@@ -721,6 +766,18 @@ class Run:
             raise BadInput(f"{self.path}: the {name} weights do not fit this run's {self.config['mdps']} MDPs of "
                            f"{self.config['env_id']}; re-run the phase that wrote {file}")
         return agent
+
+    def model(self) -> tiMe.TiMe:
+        """tiMe's weights, acting as config.json's distill settings say now: how many proposals it
+        ranks and which context it acts on are read at every evaluation, not frozen at distillation,
+        so a run re-evaluated after editing them acts on the new ones."""
+        model = self.weights("model", "model/time.safetensors", tiMe.load_model)
+        settings = self.config["phases"]["distill"]
+        try:
+            model.config = replace(model.config, **{key: settings[key] for key in ACTING if key in settings})
+        except ValueError as e:
+            raise BadInput(f"{self.path / 'config.json'}: {e}") from e
+        return model
 
 
 # --------------------------------------------------------------------------- checkpoints
@@ -1040,7 +1097,7 @@ def extract(run: Run, progress: Progress) -> None:
     last ``recent_fraction`` of every batch (the teachers and both merged baselines alike)."""
     config = run.config
     settings = config["phases"]["extract"]
-    batches = [recent(b, settings.get("recent_fraction", 1.0)) for b in run.buffers(progress)]
+    batches = run.teacher_batches(progress)
     _, _, max_action = run.spaces()
     teacher = settings["teacher"]
     description = f"extract: {'BCQ' if teacher['kind'] == 'bcq' else 'Batch SAC'} teachers"
@@ -1091,7 +1148,7 @@ def distill(run: Run, progress: Progress) -> None:
     """Phase 2: tiMe distils the teachers into Q_S (G_S, xi_S) with the set encoder f and E, P, on all
     but a held-out share of each MDP's batch. Each loss term's curve goes to curves/distill.csv, and
     what the model kept of its teachers on the held-out share to model/fidelity.json."""
-    batches = run.buffers(progress)
+    batches = run.teacher_batches(progress)
     _, _, max_action = run.spaces()
     teachers = run.weights("teachers", "teachers/teachers.safetensors", tiMe.load_teachers, len(batches))
     cfg = tiMe.TiMeConfig(**run.config["phases"]["distill"])
@@ -1115,6 +1172,8 @@ def distill(run: Run, progress: Progress) -> None:
         ",".join(f"{row[c]:.6g}" for c in columns) + "\n" for row in curve))
     kept = tiMe.fidelity(model, teachers, held_out if cfg.holdout_fraction > 0 else train, train,
                          run.config["train_tasks"], seed)
+    # which part of each batch it was distilled on: what diagnose must split the same way
+    kept["recent_fraction"] = run.config["phases"]["extract"].get("recent_fraction", 1.0)
     run.write("model/fidelity.json", kept)
     mean = kept["mean"]
     progress.note(f"distill: on held-out transitions Q_S picks Q_j's action at {mean['q_agreement']:.0%} of states "
@@ -1222,7 +1281,7 @@ class EmbeddingLog:
         self.agent, self.env_index, self.embeddings = agent, [], []
 
     def act(self, obs: np.ndarray) -> np.ndarray:
-        informed = (self.agent.mask.sum(1) > 0).cpu().numpy()
+        informed = self.agent.informed().cpu().numpy()
         actions = self.agent.act(obs)
         self.env_index.append(np.flatnonzero(informed))
         self.embeddings.append(self.agent.last_embedding.cpu().numpy()[informed])
@@ -1249,7 +1308,7 @@ def evaluation_methods(run: Run, tasks: list[float], seed: int) -> tuple[dict, s
     SAC baseline itself, whose value estimates are recorded too."""
     config = run.config
     _, act_dim, max_action = run.spaces()
-    model = run.weights("model", "model/time.safetensors", tiMe.load_model)
+    model = run.model()
     teachers = run.weights("teachers", "teachers/teachers.safetensors", tiMe.load_teachers, config["mdps"])
     batch_sac_agent = run.weights("Batch SAC baseline", "baselines/batch_sac.safetensors", sac.load_agent, 1)
     seen = [t for t in tasks if split_of(t, config) == "train"]
@@ -1293,6 +1352,8 @@ def evaluate_tasks(run: Run, progress: Progress, tasks: list[float] | None = Non
     old_trajectories = checked(report.load_eval_arrays, run.path, "trajectories") if positions else {}
     bar = progress.bar("evaluate", len(methods))
     records, trajectories = [], {}
+    # how tiMe acted, in each of its records: config.json's acting settings may change between evaluations
+    acting = {key: getattr(methods["tiMe"][0].agent.model.config, key) for key in ACTING}
     for method, (policy, method_tasks) in methods.items():
         progress.update(bar, status=method)
         if not method_tasks:
@@ -1308,6 +1369,8 @@ def evaluate_tasks(run: Run, progress: Progress, tasks: list[float] | None = Non
                       "discounted_return_mean": float(result["discounted_returns"][i].mean())}
             if "mean_velocity" in result:
                 record["mean_velocity"] = float(result["mean_velocity"][i].mean())
+            if method == "tiMe":
+                record["acting"] = acting
             if method == "batch_sac":
                 record["value_estimate"] = float(batch_sac_agent.value(result["trajectories"][i][:1])[0])
             records.append(record)
@@ -1361,7 +1424,8 @@ def diagnosis(run: Run, model: tiMe.TiMe, teachers: tiMe.Teachers, batches: list
         policies["teacher's candidates, Q_S"] = ("G_j, xi_j", "Q_S", "buffer mean", swap(proposer="teacher"))
     policies["tiMe's candidates, Q_j"] = (own, "Q_j", "buffer mean", swap(ranker="teacher"))
     policies["tiMe, buffer embedding"] = (own, "Q_S", "buffer mean", swap())
-    policies["tiMe as tested"] = (own, "Q_S", "zero, then own context", tiMe.ZeroShotAgent(model, teachers.k, seed))
+    context = "its whole episode" if model.config.test_context == "episode" else "own context"
+    policies["tiMe as tested"] = (own, "Q_S", f"zero, then {context}", tiMe.ZeroShotAgent(model, teachers.k, seed))
     policies["random"] = ("uniform", "", "", tiMe.MemorylessPolicy(
         lambda o: rng.uniform(-max_action, max_action, (len(o), act_dim))))
     env_kwargs = [{config["parameter"]: t} for t in config["train_tasks"]]
@@ -1382,7 +1446,8 @@ def diagnosis(run: Run, model: tiMe.TiMe, teachers: tiMe.Teachers, batches: list
         if "mean_velocity" in results[name]:
             row["mean_velocity"] = float(results[name]["mean_velocity"].mean())
         table.append(row)
-    result = {"tasks": config["train_tasks"], "episodes": episodes, "rows": table}
+    result = {"tasks": config["train_tasks"], "episodes": episodes, "rows": table,
+              "acting": {key: getattr(model.config, key) for key in ACTING}}
     if teachers.is_bcq:
         first = {name: results[name]["returns"][:, 0] for name in ("teacher", "tiMe as tested", "random")}
         failed = first["tiMe as tested"] < (first["teacher"] + first["random"]) / 2
@@ -1435,8 +1500,8 @@ def diagnose(run: Run, progress: Progress, episodes: int | None = None) -> None:
     if run.offline:
         progress.note(NO_ENV.format(phase="diagnose"))
         return
-    batches = run.buffers(progress)
-    model = run.weights("model", "model/time.safetensors", tiMe.load_model)
+    batches = run.distilled_batches(progress)
+    model = run.model()
     teachers = run.weights("teachers", "teachers/teachers.safetensors", tiMe.load_teachers, run.config["mdps"])
     train, held_out = tiMe.split_holdout(batches, model.config.holdout_fraction, run.seed("distill"))
     result = diagnosis(run, model, teachers, train, held_out, progress, checked_episodes(episodes, run.config))

@@ -12,7 +12,8 @@ time. For each sampled transition (s_j, a_j, r_j, s'_j) of MDP j:
 
 Each loss term but the super-Q loss is rescaled to the super-Q loss's magnitude (appendix B).
 Acting is zero-shot: no parameter update at test time; the embedding is zero at the start of an
-episode and afterwards is f of the episode's latest ``context_size`` transitions. With BCQ
+episode and afterwards is f of the episode's latest ``context_size`` transitions, or of all of them
+(``test_context``). With BCQ
 teachers the policy is BCQ's (propose with G_S, perturb with xi_S, argmax Q_S); with Batch SAC
 teachers (the toy) it is random shooting: the argmax of Q_S over uniformly random actions.
 
@@ -52,6 +53,9 @@ def _doc(default, help: str):
     return field(default=default, metadata={"help": help})
 
 
+TEST_CONTEXTS = ("recent", "episode")
+
+
 @dataclass
 class TiMeConfig:
     """Hyperparameters of the distillation (the toy's sizes from appendix B by default)."""
@@ -60,7 +64,7 @@ class TiMeConfig:
     batch_per_task: int = _doc(32, "transitions from every train MDP in each minibatch")
     lr: float = _doc(3e-4, "Adam learning rate")
     cosine_decay: bool = _doc(False, "anneal the learning rate to zero over the updates (cosine)")
-    context_size: int = _doc(1, "transitions in a context, for training and at test time")
+    context_size: int = _doc(1, "transitions in a training context, and at test time with test_context 'recent'")
     window_context_fraction: float = _doc(0.0, "share of training contexts drawn as a test episode builds "
                                                "them: the up to context_size transitions just before the "
                                                "sampled one in its episode of the batch, none at an episode's "
@@ -71,6 +75,10 @@ class TiMeConfig:
                                             "each, as a test episode's context grows over its first steps "
                                             "(not in the paper, whose contexts are of one size; off in every "
                                             "preset: it did not lift tiMe as tested on halfcheetah)")
+    test_context: str = _doc("recent", "the context at test: 'recent', the last context_size transitions of the "
+                                       "episode; or 'episode', every transition of the episode so far, pooled by "
+                                       "f's mean as a buffer context of that size would be (the paper says only "
+                                       "that the episode's transitions are the context)")
     embedding_dim: int = _doc(32, "size of the inferred MDP embedding M")
     encoder_layers: int = _doc(1, "hidden layers of the set encoder f")
     encoder_width: int = _doc(256, "width of f's hidden layers")
@@ -114,6 +122,8 @@ class TiMeConfig:
             raise ValueError(f"state_noise must be at least 0, got {self.state_noise}")
         if not 0 <= self.window_context_fraction <= 1:
             raise ValueError(f"window_context_fraction must be in [0, 1], got {self.window_context_fraction}")
+        if self.test_context not in TEST_CONTEXTS:
+            raise ValueError(f"test_context must be one of {', '.join(TEST_CONTEXTS)}, got {self.test_context!r}")
         if not 0 <= self.holdout_fraction < 1:
             raise ValueError(f"holdout_fraction must be in [0, 1), got {self.holdout_fraction}")
 
@@ -623,7 +633,9 @@ def buffer_embeddings(model: TiMe, batches: list[dict[str, np.ndarray]], per_tas
 
 class ZeroShotAgent:
     """tiMe at meta-test on N envs at once: weights frozen, one context per env, emptied at the
-    start of every episode (so the first action of an episode uses the zero embedding)."""
+    start of every episode (so the first action of an episode uses the zero embedding). The context
+    is the episode's last ``context_size`` transitions, or with ``test_context`` "episode" all of
+    them: f pools by a mean, so a running mean of each transition's features is f of them all."""
 
     def __init__(self, model: TiMe, n_envs: int, seed: int = 0):
         self.model, self.n = model, n_envs
@@ -631,12 +643,21 @@ class ZeroShotAgent:
         c = model.config.context_size
         self.context = torch.zeros(n_envs, c, model.transition_dim, device=self.device)
         self.mask = torch.zeros(n_envs, c, device=self.device)
+        self.whole_episode = model.config.test_context == "episode"
+        self.feature_sum = torch.zeros(n_envs, model.config.embedding_dim, device=self.device)
+        self.seen = torch.zeros(n_envs, 1, device=self.device)
         self.generator = torch.Generator(device=self.device).manual_seed(seed)  # candidate actions
         self.last_embedding: torch.Tensor | None = None
 
     @torch.no_grad()
     def embedding(self) -> torch.Tensor:
+        if self.whole_episode:
+            return self.feature_sum / self.seen.clamp(min=1)
         return self.model.embed(self.context, self.mask)
+
+    def informed(self) -> torch.Tensor:
+        """[N] bool: which envs' contexts hold a transition yet (the others act on the zero embedding)."""
+        return self.seen[:, 0] > 0 if self.whole_episode else self.mask.sum(1) > 0
 
     def candidate_count(self) -> int:
         return self.model.config.act_candidates if self.model.bcq_heads else self.model.config.shooting_candidates
@@ -671,11 +692,18 @@ class ZeroShotAgent:
     def observe(self, obs, actions, rewards, next_obs, episode_over) -> None:
         """Push each env's newest transition into its context; forget it when the episode ended."""
         transition = np.concatenate([obs, actions, np.asarray(rewards)[:, None], next_obs], 1)
+        transition = torch.as_tensor(transition, dtype=torch.float32, device=self.device)
+        over = torch.as_tensor(np.asarray(episode_over), device=self.device)
+        if self.whole_episode:
+            with torch.no_grad():
+                self.feature_sum += self.model.embed(transition[:, None])
+            self.seen += 1
+            self.feature_sum[over], self.seen[over] = 0.0, 0.0
+            return
         self.context = torch.roll(self.context, 1, dims=1)
         self.mask = torch.roll(self.mask, 1, dims=1)
-        self.context[:, 0] = torch.as_tensor(transition, dtype=torch.float32, device=self.device)
+        self.context[:, 0] = transition
         self.mask[:, 0] = 1.0
-        over = torch.as_tensor(np.asarray(episode_over), device=self.device)
         self.mask[over] = 0.0
 
 
@@ -836,10 +864,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--out", default="time.safetensors", help="weights file to write")
+    choices = {"precision": sac.PRECISIONS, "test_context": TEST_CONTEXTS}
     for f in fields(TiMeConfig):
         kind = (lambda v: v.lower() in ("1", "true", "yes")) if isinstance(f.default, bool) else type(f.default)
         parser.add_argument(f"--{f.name.replace('_', '-')}", type=kind, default=f.default,
-                            help=f.metadata["help"])
+                            choices=choices.get(f.name), help=f.metadata["help"])
     args = parser.parse_args(argv)
     config = TiMeConfig(**{f.name: getattr(args, f.name) for f in fields(TiMeConfig)})
     batches = [bcq.load_batch(p) for p in args.buffers]

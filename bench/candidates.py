@@ -35,7 +35,7 @@ def main() -> None:
     for path in args.runs:
         run = pipeline.Run.open(path, "cpu")
         config, tasks, seed = run.config, run.config["train_tasks"], run.seed("evaluate")
-        model = run.weights("model", "model/time.safetensors", tiMe.load_model)
+        model = run.model()
         means: dict[str, dict[float, float]] = {}
         for row in report.load_results(path):
             if row["split"] == "train":

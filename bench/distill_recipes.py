@@ -1,10 +1,10 @@
 """Distillation recipes compared on one run's buffers and teachers: what each keeps of its teachers.
 
 For each recipe (overrides of the run's ``distill`` settings), from the same seed: the distillation
-on the run's train part of every buffer, the fidelity on the held-out part (``tiMe.fidelity``) and
-the diagnosis on the train tasks (``pipeline.diagnosis``: the teacher, tiMe with parts swapped for
-the teacher's, tiMe as tested). Nothing here looks at a test task: recipes are chosen on the train
-tasks. The run folder is read, never written.
+on the train part of what the run's teachers learnt from (``Run.teacher_batches``), the fidelity on
+the held-out part (``tiMe.fidelity``) and the diagnosis on the train tasks (``pipeline.diagnosis``:
+the teacher, tiMe with parts swapped for the teacher's, tiMe as tested). Nothing here looks at a test
+task: recipes are chosen on the train tasks. The run folder is read, never written.
 
 Run from the repo root, on an idle machine:
 
@@ -44,7 +44,7 @@ def main() -> None:
                         help="folder to keep each recipe's model and diagnosis in (NAME.safetensors, NAME.json)")
     args = parser.parse_args()
     run = pipeline.Run.open(args.run, "cpu")
-    batches = run.buffers()
+    batches = run.teacher_batches()
     _, _, max_action = run.spaces()
     teachers = run.weights("teachers", "teachers/teachers.safetensors", tiMe.load_teachers, run.config["mdps"])
     base = tiMe.TiMeConfig(**run.config["phases"]["distill"])

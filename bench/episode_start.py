@@ -50,7 +50,9 @@ class Handover:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run", type=Path)
-    parser.add_argument("--model", type=Path, default=None, help="a tiMe model file (default: the run's)")
+    parser.add_argument("--model", type=Path, default=None,
+                        help="a tiMe model file (default: the run's); it acts as its own file says, "
+                        "not as the run's config.json")
     parser.add_argument("--steps", type=int, nargs="+", default=[10, 30, 100])
     parser.add_argument("--band", type=float, nargs=2, default=[0.7, 0.95], help="tasks to show one by one")
     parser.add_argument("--episodes", type=int, default=2)
@@ -58,7 +60,7 @@ def main() -> None:
     args = parser.parse_args()
     run = pipeline.Run.open(args.run, "cpu")
     model = (tiMe.load_model(args.model) if args.model
-             else run.weights("model", "model/time.safetensors", tiMe.load_model))
+             else run.model())
     teachers = run.weights("teachers", "teachers/teachers.safetensors", tiMe.load_teachers, run.config["mdps"])
     config = run.config
     seed = run.seed("diagnose") if args.seed is None else args.seed

@@ -27,10 +27,10 @@ def main() -> None:
     args = parser.parse_args()
     for path in args.runs:
         run = pipeline.Run.open(path, "cpu")
-        model = run.weights("model", "model/time.safetensors", tiMe.load_model)
+        model = run.model()
         teachers = run.weights("teachers", "teachers/teachers.safetensors", tiMe.load_teachers, run.config["mdps"])
         seed = run.seed("distill")
-        train, held_out = tiMe.split_holdout(run.buffers(), model.config.holdout_fraction, seed)
+        train, held_out = tiMe.split_holdout(run.distilled_batches(), model.config.holdout_fraction, seed)
         mean = tiMe.fidelity(model, teachers, held_out, train, run.config["train_tasks"], seed)["mean"]
         print(f"{path}: " + ", ".join(f"{name} {mean[name]:.3g}" for name in COLUMNS if name in mean), flush=True)
 

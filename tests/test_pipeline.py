@@ -192,7 +192,7 @@ def test_a_script_drives_a_phase_with_plain_progress_lines(tmp_path):
     assert lines[-1] == f"collect: already done in {run.path}"
 
 
-def test_phase_1_learns_from_the_later_part_of_each_buffer(smoke_run, tmp_path, monkeypatch):
+def test_phase_1_and_the_distillation_learn_from_the_later_part_of_each_buffer(smoke_run, tmp_path, monkeypatch):
     batch = {"rewards": np.arange(10.0), "obs": np.arange(20.0).reshape(10, 2)}
     later = pipeline.recent(batch, 0.5)
     assert later["rewards"].tolist() == [5, 6, 7, 8, 9] and later["obs"][0].tolist() == [10, 11]
@@ -211,6 +211,56 @@ def test_phase_1_learns_from_the_later_part_of_each_buffer(smoke_run, tmp_path, 
     pipeline.extract(pipeline.Run.open(run_path, "cpu"), pipeline.PrintProgress(lambda _: None))
     sizes = [len(np.load(run_path / "buffers" / f"task_{k:02d}.npz")["rewards"]) for k in range(config["mdps"])]
     assert trained_on == [[round(n / 2) for n in sizes], [sum(round(n / 2) for n in sizes)]]
+    # and tiMe is distilled on those same transitions, 2% of them held out to measure its fidelity
+    pipeline.distill(pipeline.Run.open(run_path, "cpu"), pipeline.PrintProgress(lambda _: None))
+    kept = json.loads((run_path / "model" / "fidelity.json").read_text())
+    assert kept["held_out_transitions"] == [round(0.02 * round(n / 2)) for n in sizes]
+    assert kept["recent_fraction"] == 0.5
+    # diagnose splits them as distill did; a model distilled before that record read whole batches
+    held_out_sizes = []
+    monkeypatch.setattr(pipeline, "diagnosis", lambda run, model, teachers, train, held_out, *a: (
+        held_out_sizes.append([len(b["rewards"]) for b in held_out]), {})[1])
+    pipeline.diagnose(pipeline.Run.open(run_path, "cpu"), pipeline.PrintProgress(lambda _: None))
+    del kept["recent_fraction"]
+    (run_path / "model" / "fidelity.json").write_text(json.dumps(kept))
+    done = json.loads((run_path / "phases.json").read_text())
+    del done["diagnose"]
+    (run_path / "phases.json").write_text(json.dumps(done))
+    pipeline.diagnose(pipeline.Run.open(run_path, "cpu"), pipeline.PrintProgress(lambda _: None))
+    assert held_out_sizes == [kept["held_out_transitions"], [round(0.02 * n) for n in sizes]]
+
+
+def test_acting_settings_are_read_from_the_run_s_config_at_every_evaluation(smoke_run, tmp_path):
+    run_path = tmp_path / "acting"
+    shutil.copytree(smoke_run, run_path)
+    assert pipeline.Run.open(run_path, "cpu").model().config.test_context == "recent"
+    config = json.loads((run_path / "config.json").read_text())
+    config["phases"]["distill"].update(test_context="episode", shooting_candidates=7)
+    (run_path / "config.json").write_text(json.dumps(config))
+    acting = pipeline.Run.open(run_path, "cpu").model().config
+    assert (acting.test_context, acting.shooting_candidates) == ("episode", 7)
+    # a config from before a setting existed leaves the model's own
+    del config["phases"]["distill"]["shooting_candidates"]
+    (run_path / "config.json").write_text(json.dumps(config))
+    stored = pipeline.tiMe.load_model(run_path / "model" / "time.safetensors").config.shooting_candidates
+    assert stored != 7 and pipeline.Run.open(run_path, "cpu").model().config.shooting_candidates == stored
+    # the same model, evaluated again, acts on the new context alone: with contexts of one transition,
+    # the embeddings after the first step (one row per env, logged first) are the same either way and
+    # the later ones differ
+    pipeline.evaluate_tasks(pipeline.Run.open(run_path, "cpu"), pipeline.PrintProgress(lambda _: None))
+    before, after = (np.load(path / "eval" / "embeddings.npz", allow_pickle=False)
+                     for path in (smoke_run, run_path))
+    assert np.array_equal(before["task_index"], after["task_index"])
+    first = np.arange(len(before["tasks"]))
+    assert sorted(before["task_index"][first]) == first.tolist()
+    np.testing.assert_allclose(after["embeddings"][first], before["embeddings"][first], rtol=1e-5, atol=1e-6)
+    assert np.abs(np.delete(after["embeddings"] - before["embeddings"], first, 0)).max() > 1e-4
+    records = json.loads((run_path / "eval" / "results.json").read_text())
+    assert {r["acting"]["test_context"] for r in records if r["method"] == "tiMe"} == {"episode"}
+    config["phases"]["distill"]["test_context"] = "last"
+    (run_path / "config.json").write_text(json.dumps(config))
+    with pytest.raises(pipeline.BadInput, match="config.json: test_context must be one of recent, episode"):
+        pipeline.Run.open(run_path, "cpu").model()
 
 
 def test_distill_writes_each_loss_curve_and_what_it_kept_of_the_teachers(smoke_run, halfcheetah_smoke):

@@ -1,0 +1,62 @@
+"""Which context tiMe acts on at test: the episode's last ``context_size`` transitions, or all of them.
+
+f pools a context by the mean of its transitions' features, so "tiMe, buffer embedding" in the
+diagnosis is tiMe on a context of 512 buffer transitions. Acting on the whole episode so far
+(``test_context`` "episode") gives it a context that grows the same way, from its own transitions.
+The same saved model acts both ways on a run's train tasks (2 episodes each, the diagnose phase's
+seed or ``--seeds``); ``vs teacher`` is normalised per task against the teacher and random rows of
+the run's eval/diagnosis.json, then the mean. Only train tasks: nothing here looks at a test task.
+Reads the run folders, writes nothing.
+
+    python bench/test_context.py RUN... [--model FILE] [--seeds S...] [--episodes 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import envs  # noqa: E402, F401  (registers the bmrl/ envs)
+import pipeline  # noqa: E402
+import tiMe  # noqa: E402
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("runs", type=Path, nargs="+")
+    parser.add_argument("--model", type=Path, default=None,
+                        help="a tiMe model file (default: each run's); it acts as its own file says, "
+                        "not as the run's config.json")
+    parser.add_argument("--seeds", type=int, nargs="+", default=None,
+                        help="rollout seeds (default: the diagnose phase's)")
+    parser.add_argument("--episodes", type=int, default=2)
+    args = parser.parse_args()
+    for path in args.runs:
+        run = pipeline.Run.open(path, "cpu")
+        model = (tiMe.load_model(args.model) if args.model
+                 else run.model())
+        config = run.config
+        rows = {row["policy"]: np.asarray(row["returns"])
+                for row in json.loads((path / "eval" / "diagnosis.json").read_text())["rows"]}
+        teacher, random = rows["teacher"], rows["random"]
+        halfway, gap = (teacher + random) / 2, np.where(teacher - random > 1e-9, teacher - random, np.nan)
+        env_kwargs = [{config["parameter"]: t} for t in config["train_tasks"]]
+        for seed in args.seeds or [run.seed("diagnose")]:
+            for context in tiMe.TEST_CONTEXTS:
+                model.config = replace(model.config, test_context=context)
+                agent = tiMe.ZeroShotAgent(model, len(env_kwargs), seed)
+                returns = tiMe.run_episodes(agent, config["env_id"], env_kwargs, args.episodes, seed)["returns"].mean(1)
+                vs_teacher = np.nanmean((returns - random) / gap)
+                print(f"{args.model or path} seed {seed} context {context:<8} train return {returns.mean():8.1f}  "
+                      f"vs teacher {vs_teacher:5.2f}  below halfway {int((returns < halfway).sum())}/{len(returns)}",
+                      flush=True)
+
+
+if __name__ == "__main__":
+    main()
