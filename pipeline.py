@@ -536,6 +536,11 @@ def checked(read, *args):
 ACTING = ("act_candidates", "shooting_candidates", "test_context")
 
 
+def acting(model: tiMe.TiMe) -> dict:
+    """How ``model`` acts, for the records its rollouts write."""
+    return {key: getattr(model.config, key) for key in ACTING}
+
+
 class Run:
     """A run folder: its config, its done marks (``phases.json``) and the files the phases share.
     ``checkpoint_every_s`` is how often a long training inside a phase saves its state."""
@@ -744,9 +749,12 @@ class Run:
         every batch (phase 1's setting, unless ``fraction`` is given). The distillation reads the
         same transitions as its teachers: elsewhere their values and proposals are guesses it would
         be fitted to."""
-        if fraction is None:
-            fraction = self.config["phases"]["extract"].get("recent_fraction", 1.0)
+        fraction = self.recent_fraction if fraction is None else fraction
         return [recent(batch, fraction) for batch in self.buffers(progress)]
+
+    @property
+    def recent_fraction(self) -> float:
+        return self.config["phases"]["extract"].get("recent_fraction", 1.0)
 
     def distilled_batches(self, progress: Progress | None = None) -> list[dict[str, np.ndarray]]:
         """The batches the run's model was distilled on, its held-out share among them, as
@@ -1173,7 +1181,7 @@ def distill(run: Run, progress: Progress) -> None:
     kept = tiMe.fidelity(model, teachers, held_out if cfg.holdout_fraction > 0 else train, train,
                          run.config["train_tasks"], seed)
     # which part of each batch it was distilled on: what diagnose must split the same way
-    kept["recent_fraction"] = run.config["phases"]["extract"].get("recent_fraction", 1.0)
+    kept["recent_fraction"] = run.recent_fraction
     run.write("model/fidelity.json", kept)
     mean = kept["mean"]
     progress.note(f"distill: on held-out transitions Q_S picks Q_j's action at {mean['q_agreement']:.0%} of states "
@@ -1353,7 +1361,7 @@ def evaluate_tasks(run: Run, progress: Progress, tasks: list[float] | None = Non
     bar = progress.bar("evaluate", len(methods))
     records, trajectories = [], {}
     # how tiMe acted, in each of its records: config.json's acting settings may change between evaluations
-    acting = {key: getattr(methods["tiMe"][0].agent.model.config, key) for key in ACTING}
+    acted = acting(methods["tiMe"][0].agent.model)
     for method, (policy, method_tasks) in methods.items():
         progress.update(bar, status=method)
         if not method_tasks:
@@ -1370,7 +1378,7 @@ def evaluate_tasks(run: Run, progress: Progress, tasks: list[float] | None = Non
             if "mean_velocity" in result:
                 record["mean_velocity"] = float(result["mean_velocity"][i].mean())
             if method == "tiMe":
-                record["acting"] = acting
+                record["acting"] = acted
             if method == "batch_sac":
                 record["value_estimate"] = float(batch_sac_agent.value(result["trajectories"][i][:1])[0])
             records.append(record)
@@ -1447,7 +1455,7 @@ def diagnosis(run: Run, model: tiMe.TiMe, teachers: tiMe.Teachers, batches: list
             row["mean_velocity"] = float(results[name]["mean_velocity"].mean())
         table.append(row)
     result = {"tasks": config["train_tasks"], "episodes": episodes, "rows": table,
-              "acting": {key: getattr(model.config, key) for key in ACTING}}
+              "acting": acting(model)}
     if teachers.is_bcq:
         first = {name: results[name]["returns"][:, 0] for name in ("teacher", "tiMe as tested", "random")}
         failed = first["tiMe as tested"] < (first["teacher"] + first["random"]) / 2

@@ -59,8 +59,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=None, help="the rollouts' seed (default: the diagnose phase's)")
     args = parser.parse_args()
     run = pipeline.Run.open(args.run, "cpu")
-    model = (tiMe.load_model(args.model) if args.model
-             else run.model())
+    model = tiMe.load_model(args.model) if args.model else run.model()
     teachers = run.weights("teachers", "teachers/teachers.safetensors", tiMe.load_teachers, run.config["mdps"])
     config = run.config
     seed = run.seed("diagnose") if args.seed is None else args.seed

@@ -39,8 +39,7 @@ def main() -> None:
     args = parser.parse_args()
     for path in args.runs:
         run = pipeline.Run.open(path, "cpu")
-        model = (tiMe.load_model(args.model) if args.model
-                 else run.model())
+        model = tiMe.load_model(args.model) if args.model else run.model()
         config = run.config
         rows = {row["policy"]: np.asarray(row["returns"])
                 for row in json.loads((path / "eval" / "diagnosis.json").read_text())["rows"]}
