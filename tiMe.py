@@ -12,8 +12,8 @@ time. For each sampled transition (s_j, a_j, r_j, s'_j) of MDP j:
 
 Each loss term but the super-Q loss is rescaled to the super-Q loss's magnitude (appendix B).
 Acting is zero-shot: no parameter update at test time; the embedding is zero at the start of an
-episode and afterwards is f of the episode's latest ``context_size`` transitions, or of all of them
-(``test_context``). With BCQ
+episode and afterwards is f of the episode's latest ``test_context_size`` transitions, or of all
+of them (``test_context``). With BCQ
 teachers the policy is BCQ's (propose with G_S, perturb with xi_S, argmax Q_S); with Batch SAC
 teachers (the toy) it is random shooting: the argmax of Q_S over uniformly random actions.
 
@@ -64,7 +64,7 @@ class TiMeConfig:
     batch_per_task: int = _doc(32, "transitions from every train MDP in each minibatch")
     lr: float = _doc(3e-4, "Adam learning rate")
     cosine_decay: bool = _doc(False, "anneal the learning rate to zero over the updates (cosine)")
-    context_size: int = _doc(1, "transitions in a training context, and at test time with test_context 'recent'")
+    context_size: int = _doc(1, "transitions in a training context, and by default at test with test_context 'recent'")
     window_context_fraction: float = _doc(0.0, "share of training contexts drawn as a test episode builds "
                                                "them: the up to context_size transitions just before the "
                                                "sampled one in its episode of the batch, none at an episode's "
@@ -75,10 +75,14 @@ class TiMeConfig:
                                             "each, as a test episode's context grows over its first steps "
                                             "(not in the paper, whose contexts are of one size; off in every "
                                             "preset: it did not lift tiMe as tested on halfcheetah)")
-    test_context: str = _doc("recent", "the context at test: 'recent', the last context_size transitions of the "
+    test_context: str = _doc("recent", "the context at test: 'recent', the last test_context_size transitions of the "
                                        "episode; or 'episode', every transition of the episode so far, pooled by "
                                        "f's mean as a buffer context of that size would be (the paper says only "
                                        "that the episode's transitions are the context)")
+    test_context_size: int = _doc(0, "with test_context 'recent', how many of the episode's last transitions "
+                                     "make the context at test (0: context_size, the training contexts' size; "
+                                     "0 in every preset: windows of 10-60 were level with the whole episode on "
+                                     "halfcheetah and hopper and lost on halfcheetah-mass)")
     embedding_dim: int = _doc(32, "size of the inferred MDP embedding M")
     encoder_layers: int = _doc(1, "hidden layers of the set encoder f")
     encoder_width: int = _doc(256, "width of f's hidden layers")
@@ -122,6 +126,8 @@ class TiMeConfig:
             raise ValueError(f"state_noise must be at least 0, got {self.state_noise}")
         if not 0 <= self.window_context_fraction <= 1:
             raise ValueError(f"window_context_fraction must be in [0, 1], got {self.window_context_fraction}")
+        if self.test_context_size < 0:
+            raise ValueError(f"test_context_size must be >= 0, got {self.test_context_size}")
         if self.test_context not in TEST_CONTEXTS:
             raise ValueError(f"test_context must be one of {', '.join(TEST_CONTEXTS)}, got {self.test_context!r}")
         if not 0 <= self.holdout_fraction < 1:
@@ -634,13 +640,14 @@ def buffer_embeddings(model: TiMe, batches: list[dict[str, np.ndarray]], per_tas
 class ZeroShotAgent:
     """tiMe at meta-test on N envs at once: weights frozen, one context per env, emptied at the
     start of every episode (so the first action of an episode uses the zero embedding). The context
-    is the episode's last ``context_size`` transitions, or with ``test_context`` "episode" all of
-    them: f pools by a mean, so a running mean of each transition's features is f of them all."""
+    is the episode's last ``test_context_size`` (by default ``context_size``) transitions, or with
+    ``test_context`` "episode" all of them: f pools by a mean, so a running mean of each
+    transition's features is f of them all."""
 
     def __init__(self, model: TiMe, n_envs: int, seed: int = 0):
         self.model, self.n = model, n_envs
         self.device = next(model.parameters()).device
-        c = model.config.context_size
+        c = model.config.test_context_size or model.config.context_size
         self.context = torch.zeros(n_envs, c, model.transition_dim, device=self.device)
         self.mask = torch.zeros(n_envs, c, device=self.device)
         self.whole_episode = model.config.test_context == "episode"

@@ -1,14 +1,15 @@
-"""Which context tiMe acts on at test: the episode's last ``context_size`` transitions, or all of them.
+"""Which context tiMe acts on at test: the episode's last transitions, or all of them.
 
 f pools a context by the mean of its transitions' features, so "tiMe, buffer embedding" in the
 diagnosis is tiMe on a context of 512 buffer transitions. Acting on the whole episode so far
-(``test_context`` "episode") gives it a context that grows the same way, from its own transitions.
-The same saved model acts both ways on a run's train tasks (2 episodes each, the diagnose phase's
-seed or ``--seeds``); ``vs teacher`` is normalised per task against the teacher and random rows of
-the run's eval/diagnosis.json, then the mean. Only train tasks: nothing here looks at a test task.
-Reads the run folders, writes nothing.
+(``test_context`` "episode") gives it a context that grows the same way, from its own transitions;
+the last ``--sizes`` transitions (``test_context_size``) forget how the episode began. The same
+saved model acts each way on a run's train tasks (2 episodes each, the diagnose phase's seed or
+``--seeds``), first on its own context size (``context_size``); ``vs teacher`` is normalised per
+task against the teacher and random rows of the run's eval/diagnosis.json, then the mean. Only train
+tasks: nothing here looks at a test task. Reads the run folders, writes nothing.
 
-    python bench/test_context.py RUN... [--model FILE] [--seeds S...] [--episodes 2]
+    python bench/test_context.py RUN... [--model FILE] [--seeds S...] [--sizes N...] [--episodes 2]
 """
 
 from __future__ import annotations
@@ -35,6 +36,8 @@ def main() -> None:
                         "not as the run's config.json")
     parser.add_argument("--seeds", type=int, nargs="+", default=None,
                         help="rollout seeds (default: the diagnose phase's)")
+    parser.add_argument("--sizes", type=int, nargs="*", default=[],
+                        help="also act on the episode's last N transitions, for each N")
     parser.add_argument("--episodes", type=int, default=2)
     args = parser.parse_args()
     for path in args.runs:
@@ -47,12 +50,14 @@ def main() -> None:
         halfway, gap = (teacher + random) / 2, np.where(teacher - random > 1e-9, teacher - random, np.nan)
         env_kwargs = [{config["parameter"]: t} for t in config["train_tasks"]]
         for seed in args.seeds or [run.seed("diagnose")]:
-            for context in tiMe.TEST_CONTEXTS:
-                model.config = replace(model.config, test_context=context)
+            contexts = [("recent", 0), *(("recent", n) for n in args.sizes), ("episode", 0)]
+            for context, size in contexts:
+                model.config = replace(model.config, test_context=context, test_context_size=size)
+                name = f"last {size or model.config.context_size}" if context == "recent" else context
                 agent = tiMe.ZeroShotAgent(model, len(env_kwargs), seed)
                 returns = tiMe.run_episodes(agent, config["env_id"], env_kwargs, args.episodes, seed)["returns"].mean(1)
                 vs_teacher = np.nanmean((returns - random) / gap)
-                print(f"{args.model or path} seed {seed} context {context:<8} train return {returns.mean():8.1f}  "
+                print(f"{args.model or path} seed {seed} context {name:<8} train return {returns.mean():8.1f}  "
                       f"vs teacher {vs_teacher:5.2f}  below halfway {int((returns < halfway).sum())}/{len(returns)}",
                       flush=True)
 

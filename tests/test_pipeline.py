@@ -235,10 +235,10 @@ def test_acting_settings_are_read_from_the_run_s_config_at_every_evaluation(smok
     shutil.copytree(smoke_run, run_path)
     assert pipeline.Run.open(run_path, "cpu").model().config.test_context == "recent"
     config = json.loads((run_path / "config.json").read_text())
-    config["phases"]["distill"].update(test_context="episode", shooting_candidates=7)
+    config["phases"]["distill"].update(test_context="episode", shooting_candidates=7, test_context_size=5)
     (run_path / "config.json").write_text(json.dumps(config))
     acting = pipeline.Run.open(run_path, "cpu").model().config
-    assert (acting.test_context, acting.shooting_candidates) == ("episode", 7)
+    assert (acting.test_context, acting.shooting_candidates, acting.test_context_size) == ("episode", 7, 5)
     # a config from before a setting existed leaves the model's own
     del config["phases"]["distill"]["shooting_candidates"]
     (run_path / "config.json").write_text(json.dumps(config))

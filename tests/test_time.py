@@ -41,26 +41,33 @@ def test_embedding_is_zero_at_the_start_of_each_episode():
     assert agent.act(obs).shape == (3, 2)
 
 
-def test_an_episode_context_is_f_of_every_transition_of_the_episode_so_far():
+def test_a_test_context_is_f_of_the_episode_s_last_transitions_or_of_every_one_so_far():
     torch.manual_seed(0)
-    model = tiMe.TiMe(2, 2, 1.0, replace(SMALL, context_size=1, test_context="episode"), bcq_heads=False)
+    model = tiMe.TiMe(2, 2, 1.0, replace(SMALL, context_size=1), bcq_heads=False)
     model.transition_std.fill_(0.5)  # standardisation that is not the identity
-    agent = tiMe.ZeroShotAgent(model, n_envs=2)
+    agents = {}  # each agent takes its context's shape from the model's config when it is built
+    for name, acting in (("last", {}), ("last 3", {"test_context_size": 3}), ("episode", {"test_context": "episode"})):
+        model.config = replace(model.config, **{"test_context": "recent", "test_context_size": 0, **acting})
+        agents[name] = tiMe.ZeroShotAgent(model, n_envs=2)
     rng = np.random.default_rng(0)
     seen = []
     for step in range(4):
         obs, actions, next_obs = rng.normal(size=(2, 2)), rng.normal(size=(2, 2)), rng.normal(size=(2, 2))
         rewards = rng.normal(size=2)
-        agent.observe(obs, actions, rewards, next_obs, np.array([False, step == 3]))
+        for agent in agents.values():
+            agent.observe(obs, actions, rewards, next_obs, np.array([False, step == 3]))
         seen.append(np.concatenate([obs, actions, rewards[:, None], next_obs], 1))
     context = torch.as_tensor(np.stack(seen, 1), dtype=torch.float32)  # [envs, 4 transitions, transition]
-    # env 0 acts on all four transitions (not only the last, as a context of size 1 would)
-    torch.testing.assert_close(agent.embedding()[0], model.embed(context[:1])[0])
-    assert not torch.allclose(agent.embedding()[0], model.embed(context[:1, -1:])[0])
-    assert torch.all(agent.embedding()[1] == 0)  # env 1's episode ended: its next one starts empty
-    assert agent.informed().tolist() == [True, False]
+    # env 0 acts on its last transition, its last three, or all four
+    for name, first in (("last", 3), ("last 3", 1), ("episode", 0)):
+        torch.testing.assert_close(agents[name].embedding()[0], model.embed(context[:1, first:])[0])
+        assert torch.all(agents[name].embedding()[1] == 0)  # env 1's episode ended: its next one starts empty
+        assert agents[name].informed().tolist() == [True, False]
+    assert not torch.allclose(agents["last 3"].embedding()[0], agents["episode"].embedding()[0])
     with pytest.raises(ValueError, match="test_context"):
         replace(SMALL, test_context="last")
+    with pytest.raises(ValueError, match="test_context_size"):
+        replace(SMALL, test_context_size=-1)
 
 
 @pytest.mark.slow
