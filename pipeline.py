@@ -1432,8 +1432,8 @@ def diagnosis(run: Run, model: tiMe.TiMe, teachers: tiMe.Teachers, batches: list
         policies["teacher's candidates, Q_S"] = ("G_j, xi_j", "Q_S", "buffer mean", swap(proposer="teacher"))
     policies["tiMe's candidates, Q_j"] = (own, "Q_j", "buffer mean", swap(ranker="teacher"))
     policies["tiMe, buffer embedding"] = (own, "Q_S", "buffer mean", swap())
-    window = model.config.test_context_size or model.config.context_size
-    context = "its whole episode" if model.config.test_context == "episode" else f"its last {window}"
+    context = ("its whole episode" if model.config.test_context == "episode"
+               else f"its last {model.config.recent_context_size}")
     policies["tiMe as tested"] = (own, "Q_S", f"zero, then {context}", tiMe.ZeroShotAgent(model, teachers.k, seed))
     policies["random"] = ("uniform", "", "", tiMe.MemorylessPolicy(
         lambda o: rng.uniform(-max_action, max_action, (len(o), act_dim))))

@@ -117,6 +117,11 @@ class TiMeConfig:
     precision: str = _doc("fp32", "fp32, or bf16: the heads' hidden layers under bfloat16 autocast, their "
                                   "output layers and Adam in float32")
 
+    @property
+    def recent_context_size(self) -> int:
+        """How many of the episode's last transitions tiMe acts on with test_context 'recent'."""
+        return self.test_context_size or self.context_size
+
     def __post_init__(self):
         if self.precision not in sac.PRECISIONS:
             raise ValueError(f"precision must be one of {', '.join(sac.PRECISIONS)}, got {self.precision!r}")
@@ -647,7 +652,7 @@ class ZeroShotAgent:
     def __init__(self, model: TiMe, n_envs: int, seed: int = 0):
         self.model, self.n = model, n_envs
         self.device = next(model.parameters()).device
-        c = model.config.test_context_size or model.config.context_size
+        c = model.config.recent_context_size
         self.context = torch.zeros(n_envs, c, model.transition_dim, device=self.device)
         self.mask = torch.zeros(n_envs, c, device=self.device)
         self.whole_episode = model.config.test_context == "episode"

@@ -53,7 +53,7 @@ def main() -> None:
             contexts = [("recent", 0), *(("recent", n) for n in args.sizes), ("episode", 0)]
             for context, size in contexts:
                 model.config = replace(model.config, test_context=context, test_context_size=size)
-                name = f"last {size or model.config.context_size}" if context == "recent" else context
+                name = f"last {model.config.recent_context_size}" if context == "recent" else context
                 agent = tiMe.ZeroShotAgent(model, len(env_kwargs), seed)
                 returns = tiMe.run_episodes(agent, config["env_id"], env_kwargs, args.episodes, seed)["returns"].mean(1)
                 vs_teacher = np.nanmean((returns - random) / gap)
