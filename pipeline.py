@@ -94,7 +94,10 @@ TOY_DISTILL = dict(lr=1e-3, cosine_decay=True, batch_per_task=128, empty_context
 # annealed 1e-3 to match its teachers (|G_S - G_j|² 0.26 -> 0.09). On all 29 MDPs the same G_S
 # (3x256) fit its teachers to only 0.26 and its candidates, even ranked by the teachers' own Q_j,
 # lost a quarter of their return (diagnosis 0.74), so G_S is 512 wide (0.21; diagnosis 0.86, tiMe as
-# tested 0.75 -> 0.88; BENCHMARKS.md, "halfcheetah-29 under the new default"). Its SAC and BCQ updates
+# tested 0.75 -> 0.88; BENCHMARKS.md, "halfcheetah-29 under the new default"); on the later-half data
+# below, 4x768 (|G_S - G_j|² 0.12 -> 0.09 over seeds 0-2; tiMe as tested on the train tasks, 4 rollout
+# seeds each, -72.2 -> -65.6, tasks below halfway 28 -> 24 of 348; BENCHMARKS.md "a 4x768 G_S, adopted").
+# The paper's G_S is 7x750. Distill takes about 12 minutes instead of 10. Its SAC and BCQ updates
 # run in bf16 where the hardware has bf16 matrix units (``--precision auto``): fp32 would not fit the
 # 90 minutes. The oracle always gets the collect phase's budget.
 # Phase 1 and the distillation read only the later half of each buffer (``recent_fraction`` 0.5):
@@ -114,7 +117,7 @@ TOY_DISTILL = dict(lr=1e-3, cosine_decay=True, batch_per_task=128, empty_context
 # (``ranking_candidates``): drawing the acting count there too made distill 3.7x slower
 # (halfcheetah-mass, 12 against 45 updates/s) in a recipe no measurement had chosen.
 HALFCHEETAH_DISTILL = dict(ranking_loss=True, updates=20_000, batch_per_task=16, lr=1e-3, cosine_decay=True,
-                           generator_width=512, act_candidates=100)
+                           generator_layers=4, generator_width=768, act_candidates=100)
 # hopper keeps the paper's network sizes but takes halfcheetah's optimisation (ranking loss, 20k
 # updates of 16 transitions per MDP, cosine-annealed 1e-3) and the toy's 10% of empty contexts. With
 # the paper's loss and 10k updates of 4 transitions at 3e-4, G_S fit its teachers to 0.145 (their
@@ -214,11 +217,14 @@ PRESETS: dict[str, dict[str, dict]] = {
 # last transition as its context at test: acting on the whole episode lowered tiMe vs its teachers
 # on its train tasks from 1.04 / 1.01 / 1.11 to 0.94 / 1.00 / 1.07 on its three seeds (3 rollout
 # seeds each), and raised the tasks below halfway from random to the teacher from 3 of 144 to 14.
+# Its G_S stays 3x512, the size its three seeds were measured with (4x768 was chosen on the velocity
+# family's later-half data and not measured here).
 for _preset in PRESETS:
     PRESETS[_preset]["halfcheetah-mass"] = PRESETS[_preset]["halfcheetah"]
 PRESETS["default"]["halfcheetah-mass"] = dict(
     PRESETS["default"]["halfcheetah"], recent_fraction=1.0,
-    distill=dict(PRESETS["default"]["halfcheetah"]["distill"], test_context="recent"))
+    distill=dict(PRESETS["default"]["halfcheetah"]["distill"], test_context="recent", generator_layers=3,
+                 generator_width=512))
 # A family from any gymnasium env (``bmrl run --env-id``) gets budgets nobody measured on that env:
 # the thermostat's, the smallest measured ones that learn a control task (64-wide networks, 8k env
 # steps per MDP; 10 minutes for 8 MDPs of 96-step episodes on a 2-core CPU), and at `paper` the
