@@ -13,9 +13,9 @@ time. For each sampled transition (s_j, a_j, r_j, s'_j) of MDP j:
 Each loss term but the super-Q loss is rescaled to the super-Q loss's magnitude (appendix B).
 Acting is zero-shot: no parameter update at test time; the embedding is zero at the start of an
 episode and afterwards is f of the episode's latest ``test_context_size`` transitions, or of all
-of them (``test_context``). With BCQ
-teachers the policy is BCQ's (propose with G_S, perturb with xi_S, argmax Q_S); with Batch SAC
-teachers (the toy) it is random shooting: the argmax of Q_S over uniformly random actions.
+of them (``test_context``). With BCQ teachers the policy is BCQ's (propose with G_S, perturb with
+xi_S, argmax Q_S); with Batch SAC teachers (the toy) it is random shooting: the argmax of Q_S over
+uniformly random actions.
 
 Minibatches are stratified: ``batch_per_task`` transitions from every train MDP, so each batched
 teacher evaluates its own slice in one call. That is Algorithm 1's "pick an MDP j at random" with
