@@ -98,6 +98,11 @@ class TiMeConfig:
     perturbation_layers: int = _doc(3, "hidden layers of the super perturbation xi_S (BCQ teachers)")
     perturbation_width: int = _doc(256, "width of xi_S's hidden layers")
     rescale_losses: bool = _doc(True, "scale every loss term to the super-Q loss's magnitude")
+    loss_scale_momentum: float = _doc(0.0, "with rescale_losses, the magnitudes' running mean over minibatches "
+                                           "(this momentum, bias-corrected) sets each term's factor; 0: each "
+                                           "minibatch's own ratio (the paper says only that the terms are scaled "
+                                           "to the super-Q loss's magnitude; 0 in every preset: 0.99 on "
+                                           "halfcheetah fitted G_S closer and lost return as tested)")
     ranking_loss: bool = _doc(False, "also fit Q_S's differences between candidate actions at each state "
                                      "to Q_j's (not in the paper: acting ranks candidates whose Q_j differ by "
                                      "a fraction of Q_S's error at the data's actions)")
@@ -135,6 +140,8 @@ class TiMeConfig:
             raise ValueError(f"test_context_size must be >= 0, got {self.test_context_size}")
         if self.test_context not in TEST_CONTEXTS:
             raise ValueError(f"test_context must be one of {', '.join(TEST_CONTEXTS)}, got {self.test_context!r}")
+        if not 0 <= self.loss_scale_momentum < 1:
+            raise ValueError(f"loss_scale_momentum must be in [0, 1), got {self.loss_scale_momentum}")
         if not 0 <= self.holdout_fraction < 1:
             raise ValueError(f"holdout_fraction must be in [0, 1), got {self.holdout_fraction}")
 
@@ -452,6 +459,27 @@ def loss_terms(model: TiMe, teachers: Teachers, batch: dict[str, torch.Tensor]) 
     return terms
 
 
+class LossScales(nn.Module):
+    """The factors that scale every loss term to the super-Q loss's magnitude (appendix B). With a
+    momentum, a magnitude is a running mean over minibatches, so that a term's factor does not swing
+    with each minibatch's draw; its state is a buffer, so a resumed distillation goes on with the
+    same factors."""
+
+    def __init__(self, terms: int, momentum: float):
+        super().__init__()
+        self.momentum = momentum
+        self.register_buffer("magnitudes", torch.zeros(terms))
+        self.register_buffer("steps", torch.zeros(()))
+
+    def forward(self, terms: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        values = torch.stack([term.detach() for term in terms.values()])
+        if self.momentum:
+            self.magnitudes.mul_(self.momentum).add_((1 - self.momentum) * values)
+            self.steps += 1
+            values = self.magnitudes / (1 - self.momentum ** self.steps)  # bias-corrected, as Adam's moments
+        return {name: values[0] / value.clamp(min=1e-8) for name, value in zip(terms, values)}
+
+
 def train(batches: list[dict[str, np.ndarray]], teachers: Teachers, max_action: float,
           config: TiMeConfig, seed: int = 0, device: str = "cpu", progress: ProgressFn | None = None,
           progress_every: int = 500, checkpoint: sac.CheckpointFn | None = None,
@@ -479,17 +507,20 @@ def train(batches: list[dict[str, np.ndarray]], teachers: Teachers, max_action: 
     # fused: one Adam kernel for all the heads' tensors (the step is a tenth of a toy-size update)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, fused=True)
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, config.updates) if config.cosine_decay else None
-    parts = {"model": model, "optimizer": optimizer, **({"schedule": schedule} if schedule else {})}
+    # q, next_obs, reward, q_ranking (ranking_loss), generator and perturbation (BCQ teachers)
+    loss_scales = LossScales(3 + config.ranking_loss + 2 * teachers.is_bcq, config.loss_scale_momentum).to(device)
+    parts = {"model": model, "optimizer": optimizer, **({"schedule": schedule} if schedule else {}),
+             **({"loss_scales": loss_scales} if config.loss_scale_momentum else {})}
     first = 1 if resume is None else sac.restore_training_state(parts, resume) + 1
     start, sums, since = time.perf_counter(), None, 0
     for update in range(first, config.updates + 1):
         terms = loss_terms(model, teachers, sampler.sample(config.batch_per_task, config.context_size,
                                                                  config.window_context_fraction))
+        scales = loss_scales(terms) if config.rescale_losses else {}
         loss = terms["q"]
         for name, term in terms.items():
             if name != "q":
-                scale = (terms["q"] / term.clamp(min=1e-8)).detach() if config.rescale_losses else 1.0
-                loss = loss + scale * term
+                loss = loss + scales.get(name, 1.0) * term
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()

@@ -9,7 +9,7 @@ saved model acts each way on a run's train tasks (2 episodes each, the diagnose 
 task against the teacher and random rows of the run's eval/diagnosis.json, then the mean. Only train
 tasks: nothing here looks at a test task. Reads the run folders, writes nothing.
 
-    python bench/test_context.py RUN... [--model FILE] [--seeds S...] [--sizes N...] [--episodes 2]
+    python bench/test_context.py RUN... [--model FILE] [--seeds S...] [--sizes N...] [--episodes 2] [--no-recent]
 """
 
 from __future__ import annotations
@@ -39,6 +39,8 @@ def main() -> None:
     parser.add_argument("--sizes", type=int, nargs="*", default=[],
                         help="also act on the episode's last N transitions, for each N")
     parser.add_argument("--episodes", type=int, default=2)
+    parser.add_argument("--no-recent", action="store_true",
+                        help="act on the whole episode only, not also on the model's own context size")
     args = parser.parse_args()
     for path in args.runs:
         run = pipeline.Run.open(path, "cpu")
@@ -50,7 +52,8 @@ def main() -> None:
         halfway, gap = (teacher + random) / 2, np.where(teacher - random > 1e-9, teacher - random, np.nan)
         env_kwargs = [{config["parameter"]: t} for t in config["train_tasks"]]
         for seed in args.seeds or [run.seed("diagnose")]:
-            contexts = [("recent", 0), *(("recent", n) for n in args.sizes), ("episode", 0)]
+            contexts = [*([] if args.no_recent else [("recent", 0)]), *(("recent", n) for n in args.sizes),
+                        ("episode", 0)]
             for context, size in contexts:
                 model.config = replace(model.config, test_context=context, test_context_size=size)
                 name = f"last {model.config.recent_context_size}" if context == "recent" else context

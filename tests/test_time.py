@@ -215,6 +215,38 @@ def test_acting_settings_leave_the_distillation_unchanged():
         replace(config, ranking_candidates=1)
 
 
+def test_loss_terms_are_scaled_to_the_super_q_loss_by_each_minibatch_or_by_running_means():
+    terms = [{"q": torch.tensor(2.0), "generator": torch.tensor(4.0)},
+             {"q": torch.tensor(1.0), "generator": torch.tensor(0.5)}]
+    each = tiMe.LossScales(2, 0.0)
+    assert [each(t)["generator"].item() for t in terms] == [0.5, 2.0]
+    running = tiMe.LossScales(2, 0.5)
+    assert running(terms[0])["generator"].item() == 0.5  # bias-corrected: the first minibatch's own ratio
+    second = running(terms[1])  # magnitudes (0.25 * 2 + 0.5 * 1, 0.25 * 4 + 0.5 * 0.5) / (1 - 0.5²)
+    assert second["generator"].item() == pytest.approx(1.0 / 1.25) and second["q"].item() == 1.0
+    with pytest.raises(ValueError, match="loss_scale_momentum"):
+        replace(SMALL, loss_scale_momentum=1.0)
+
+
+def test_a_distillation_resumed_with_running_loss_scales_equals_an_uninterrupted_one():
+    batches = random_batches(2, 200, 3, 2)
+    teacher_agent = bcq.BCQ(2, 3, 2, 1.0, replace(bcq.BCQConfig(), hidden1=16, hidden2=16, vae_hidden=16))
+    teachers = tiMe.Teachers(teacher_agent.requires_grad_(False))
+    config = replace(SMALL, updates=40, batch_per_task=16, generator_width=32, perturbation_width=32,
+                     loss_scale_momentum=0.9, cosine_decay=True)
+    states = {}
+    whole = tiMe.train(batches, teachers, 1.0, config, seed=3, progress_every=10,
+                       checkpoint=lambda update, state: states.setdefault(update, state()))
+    assert "loss_scales.magnitudes" in states[20][0]
+    torch.manual_seed(123)  # the resumed training must not depend on the random state it starts in
+    resumed = tiMe.train(batches, teachers, 1.0, config, seed=3, progress_every=10, resume=states[20])
+    for name, value in whole.state_dict().items():
+        assert torch.equal(value, resumed.state_dict()[name]), name
+    per_minibatch = tiMe.train(batches, teachers, 1.0, replace(config, loss_scale_momentum=0.0), seed=3)
+    assert not torch.equal(per_minibatch.state_dict()["super_generator.0.weight"],
+                           whole.state_dict()["super_generator.0.weight"])
+
+
 def test_holdout_split_is_disjoint_complete_and_never_empty():
     batches = random_batches(2, 100, 3, 1)
     train, held_out = tiMe.split_holdout(batches, 0.05, seed=0)

@@ -1,0 +1,127 @@
+"""How well tiMe names its MDP as tested, and what a wrong name costs it.
+
+The diagnosis separates "tiMe, buffer embedding" (the MDP given) from "tiMe as tested" (the MDP
+inferred from the episode's own transitions). Where the two differ, either the inference is off or
+the heads are sensitive to a small error in it. Two measures on a run's train tasks tell which:
+
+1. **Identification over an episode.** tiMe acts as tested (zero embedding, then every transition
+   of the episode so far); at some steps of each train task's first episode, its embedding is read
+   as the train MDP whose buffer embedding (mean over 512 buffer contexts, as the diagnosis's) lies
+   nearest. Reported: the mean and largest distance of that MDP from the true one, in train-task
+   spacings, and the share of tasks read exactly.
+2. **A neighbour's embedding.** tiMe acting on the buffer embedding of the train MDP one spacing
+   above (the top one: below) instead of its own. Its return against its own embedding's says how
+   much one spacing of error costs.
+3. **The start.** tiMe acting as tested for an episode's first T steps, then on its own buffer
+   embedding (``--handover``): if it earns what the buffer embedding earns, the episode is not lost
+   to what the first T steps' contexts said.
+
+``vs teacher`` is normalised per task against the teacher and random rows of the run's
+eval/diagnosis.json, then the mean, at the diagnose phase's seed. Only train tasks. Reads the run
+folders, writes nothing.
+
+    python bench/identification.py RUN... [--model FILE] [--episodes 2] [--handover 10 30]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import envs  # noqa: E402, F401  (registers the bmrl/ envs)
+import pipeline  # noqa: E402
+import tiMe  # noqa: E402
+
+STEPS = (1, 3, 10, 30, 100, 199)
+
+
+class RecordingAgent(tiMe.ZeroShotAgent):
+    """tiMe as tested, keeping the embedding each env's first episode acted on at ``STEPS`` (NaN
+    where that episode ended before)."""
+
+    def __init__(self, model: tiMe.TiMe, n_envs: int, seed: int):
+        super().__init__(model, n_envs, seed)
+        self.steps, self.first_over = np.zeros(n_envs, dtype=int), np.zeros(n_envs, dtype=bool)
+        self.recorded = {step: torch.full((n_envs, model.config.embedding_dim), float("nan")) for step in STEPS}
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        actions = super().act(obs)
+        for step, kept in self.recorded.items():
+            now = torch.as_tensor((self.steps == step) & ~self.first_over)
+            kept[now] = self.last_embedding[now]
+        return actions
+
+    def observe(self, obs, actions, rewards, next_obs, episode_over) -> None:
+        super().observe(obs, actions, rewards, next_obs, episode_over)
+        self.steps += 1
+        self.first_over |= np.asarray(episode_over)
+
+
+class GivenAfter(tiMe.PartSwapAgent):
+    """tiMe as tested for the first ``steps`` steps of every episode, then on the given embedding."""
+
+    def __init__(self, model: tiMe.TiMe, teachers: tiMe.Teachers, embedding: torch.Tensor, steps: int, seed: int):
+        super().__init__(model, teachers, list(range(len(embedding))), embedding=embedding, seed=seed)
+        self.handover, self.steps = steps, torch.zeros(len(embedding), dtype=torch.long)
+
+    def embedding(self) -> torch.Tensor:
+        inferred = tiMe.ZeroShotAgent.embedding(self)
+        return torch.where((self.steps < self.handover)[:, None], inferred, self.fixed_embedding)
+
+    def observe(self, obs, actions, rewards, next_obs, episode_over) -> None:
+        super().observe(obs, actions, rewards, next_obs, episode_over)
+        self.steps = torch.where(torch.as_tensor(np.asarray(episode_over)), 0, self.steps + 1)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("runs", type=Path, nargs="+")
+    parser.add_argument("--model", type=Path, default=None, help="a tiMe model file (default: each run's)")
+    parser.add_argument("--episodes", type=int, default=2)
+    parser.add_argument("--handover", type=int, nargs="*", default=[10, 30],
+                        help="also act as tested for this many steps, then on the MDP's buffer embedding")
+    args = parser.parse_args()
+    for path in args.runs:
+        run = pipeline.Run.open(path, "cpu")
+        model = tiMe.load_model(args.model) if args.model else run.model()
+        teachers = run.weights("teachers", "teachers/teachers.safetensors", tiMe.load_teachers, run.config["mdps"])
+        train, _ = tiMe.split_holdout(run.teacher_batches(), model.config.holdout_fraction, run.seed("distill"))
+        seed, config = run.seed("diagnose"), run.config
+        own = tiMe.buffer_embeddings(model, train, seed=seed)
+        k = len(own)
+        rows = {row["policy"]: np.asarray(row["returns"])
+                for row in json.loads((path / "eval" / "diagnosis.json").read_text())["rows"]}
+        teacher, random = rows["teacher"], rows["random"]
+        gap = np.where(teacher - random > 1e-9, teacher - random, np.nan)
+        env_kwargs = [{config["parameter"]: t} for t in config["train_tasks"]]
+        name = args.model or path
+
+        recording = RecordingAgent(model, k, seed)
+        returns = tiMe.run_episodes(recording, config["env_id"], env_kwargs, args.episodes, seed)["returns"].mean(1)
+        print(f"{name}: tiMe as tested, train return {returns.mean():.1f}, "
+              f"vs teacher {np.nanmean((returns - random) / gap):.2f}", flush=True)
+        for step, embedding in recording.recorded.items():
+            reached = ~torch.isnan(embedding[:, 0])
+            read = torch.cdist(embedding[reached], own).argmin(1).numpy()
+            error = np.abs(read - np.arange(k)[reached.numpy()])
+            print(f"   step {step:4d}: read {error.mean():5.2f} spacings off (at most {error.max()}), "
+                  f"exact on {np.mean(error == 0):.2f} ({int(reached.sum())} tasks)")
+
+        neighbour = [i + 1 if i + 1 < k else i - 1 for i in range(k)]
+        handovers = {"its own buffer embedding": (own, 0), "a neighbour's": (own[neighbour], 0),
+                     **{f"as tested, its own after {t}": (own, t) for t in args.handover}}
+        for label, (embedding, steps) in handovers.items():
+            agent = GivenAfter(model, teachers, embedding, steps, seed)
+            returns = tiMe.run_episodes(agent, config["env_id"], env_kwargs, args.episodes, seed)["returns"].mean(1)
+            print(f"   {label:<30} train return {returns.mean():8.1f}  "
+                  f"vs teacher {np.nanmean((returns - random) / gap):5.2f}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
