@@ -108,6 +108,8 @@ def main() -> None:
               f"vs teacher {np.nanmean((returns - random) / gap):.2f}", flush=True)
         for step, embedding in recording.recorded.items():
             reached = ~torch.isnan(embedding[:, 0])
+            if not reached.any():  # every first episode ended before this step
+                continue
             read = torch.cdist(embedding[reached], own).argmin(1).numpy()
             error = np.abs(read - np.arange(k)[reached.numpy()])
             print(f"   step {step:4d}: read {error.mean():5.2f} spacings off (at most {error.max()}), "
