@@ -471,13 +471,13 @@ class LossScales(nn.Module):
         self.register_buffer("magnitudes", torch.zeros(terms))
         self.register_buffer("steps", torch.zeros(()))
 
-    def forward(self, terms: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        values = torch.stack([term.detach() for term in terms.values()])
+    def forward(self, values: torch.Tensor) -> torch.Tensor:
+        """[terms] detached loss values, the super-Q loss's first -> each term's factor [terms]."""
         if self.momentum:
             self.magnitudes.mul_(self.momentum).add_((1 - self.momentum) * values)
             self.steps += 1
             values = self.magnitudes / (1 - self.momentum ** self.steps)  # bias-corrected, as Adam's moments
-        return {name: values[0] / value.clamp(min=1e-8) for name, value in zip(terms, values)}
+        return values[0] / values.clamp(min=1e-8)
 
 
 def train(batches: list[dict[str, np.ndarray]], teachers: Teachers, max_action: float,
@@ -516,18 +516,18 @@ def train(batches: list[dict[str, np.ndarray]], teachers: Teachers, max_action: 
     for update in range(first, config.updates + 1):
         terms = loss_terms(model, teachers, sampler.sample(config.batch_per_task, config.context_size,
                                                                  config.window_context_fraction))
-        scales = loss_scales(terms) if config.rescale_losses else {}
+        # summed on the device for the curves, read only when reported: no host sync in the loop
+        values = torch.stack([term.detach() for term in terms.values()])
+        factors = loss_scales(values) if config.rescale_losses else torch.ones_like(values)
         loss = terms["q"]
-        for name, term in terms.items():
+        for factor, (name, term) in zip(factors, terms.items()):
             if name != "q":
-                loss = loss + scales.get(name, 1.0) * term
+                loss = loss + factor * term
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
         if schedule:
             schedule.step()
-        # summed on the device, read only when reported: no host sync in the loop
-        values = torch.stack([term.detach() for term in terms.values()])
         sums, since = (values if sums is None else sums + values), since + 1
         if update % progress_every == 0 or update == config.updates:
             if progress:

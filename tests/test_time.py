@@ -216,14 +216,13 @@ def test_acting_settings_leave_the_distillation_unchanged():
 
 
 def test_loss_terms_are_scaled_to_the_super_q_loss_by_each_minibatch_or_by_running_means():
-    terms = [{"q": torch.tensor(2.0), "generator": torch.tensor(4.0)},
-             {"q": torch.tensor(1.0), "generator": torch.tensor(0.5)}]
+    terms = [torch.tensor([2.0, 4.0]), torch.tensor([1.0, 0.5])]  # (super-Q loss, generator loss)
     each = tiMe.LossScales(2, 0.0)
-    assert [each(t)["generator"].item() for t in terms] == [0.5, 2.0]
+    assert [each(t)[1].item() for t in terms] == [0.5, 2.0]
     running = tiMe.LossScales(2, 0.5)
-    assert running(terms[0])["generator"].item() == 0.5  # bias-corrected: the first minibatch's own ratio
+    assert running(terms[0])[1].item() == 0.5  # bias-corrected: the first minibatch's own ratio
     second = running(terms[1])  # magnitudes (0.25 * 2 + 0.5 * 1, 0.25 * 4 + 0.5 * 0.5) / (1 - 0.5²)
-    assert second["generator"].item() == pytest.approx(1.0 / 1.25) and second["q"].item() == 1.0
+    assert second[1].item() == pytest.approx(1.0 / 1.25) and second[0].item() == 1.0
     with pytest.raises(ValueError, match="loss_scale_momentum"):
         replace(SMALL, loss_scale_momentum=1.0)
 
