@@ -95,6 +95,10 @@ def announce(run: pipeline.Run) -> None:
     config = run.config
     console.print(f"run folder: [bold]{escape(str(run.path))}[/]  ({config['mdps']} MDPs, preset {config['preset']}, "
                   f"device {config['device']}, {config.get('precision', 'fp32')})")
+    # A bf16 run asked for here, or begun on another machine and resumed here, would crawl unannounced.
+    if config.get("precision") == "bf16" and config["device"] == "cpu" and not pipeline.bf16_matrix_units("cpu"):
+        console.print("warning: this run is bf16, but this CPU has no bf16 units (AMX, AVX-512 BF16): its SAC and "
+                      "BCQ updates are emulated here, 13-17x slower than in fp32 (BENCHMARKS.md)")
 
 
 def results_table(run: pipeline.Run) -> Table:

@@ -2,19 +2,24 @@
 
 The diagnosis separates "tiMe, buffer embedding" (the MDP given) from "tiMe as tested" (the MDP
 inferred from the episode's own transitions). Where the two differ, either the inference is off or
-the heads are sensitive to a small error in it. Two measures on a run's train tasks tell which:
+the heads are sensitive to a small error in it. Three measures on a run's train tasks tell which:
 
 1. **Identification over an episode.** tiMe acts as tested (zero embedding, then every transition
    of the episode so far); at some steps of each train task's first episode, its embedding is read
    as the train MDP whose buffer embedding (mean over 512 buffer contexts, as the diagnosis's) lies
    nearest. Reported: the mean and largest distance of that MDP from the true one, in train-task
-   spacings, and the share of tasks read exactly.
+   spacings, and the share of tasks read exactly; and how far the embedding lies from that nearest
+   buffer embedding, in units of the mean distance between neighbouring MDPs' buffer embeddings
+   (off the buffer embeddings' curve, the heads act on an embedding they were not fitted near).
 2. **A neighbour's embedding.** tiMe acting on the buffer embedding of the train MDP one spacing
    above (the top one: below) instead of its own. Its return against its own embedding's says how
    much one spacing of error costs.
 3. **The start.** tiMe acting as tested for an episode's first T steps, then on its own buffer
    embedding (``--handover``): if it earns what the buffer embedding earns, the episode is not lost
-   to what the first T steps' contexts said.
+   to what the first T steps' contexts said. Where it is lost, two more rows tell whether the first
+   T steps left the cheetah in a state no policy recovers from (tiMe as tested for T steps, then the
+   MDP's own teacher) or whether tiMe's own first actions lose it (the teacher for T steps, then
+   tiMe as tested, its context holding the teacher's transitions).
 
 ``vs teacher`` is normalised per task against the teacher and random rows of the run's
 eval/diagnosis.json, then the mean, at the diagnose phase's seed. Only train tasks. Reads the run
@@ -64,15 +69,29 @@ class RecordingAgent(tiMe.ZeroShotAgent):
 
 
 class GivenAfter(tiMe.PartSwapAgent):
-    """tiMe as tested for the first ``steps`` steps of every episode, then on the given embedding."""
+    """For the first ``steps`` steps of every episode one way of acting, then another: ``first`` and
+    ``then`` each "tested" (tiMe on the episode's context), "given" (tiMe on the given embedding) or
+    "teacher" (the MDP's own teacher). The context grows from every step's transition either way."""
 
-    def __init__(self, model: tiMe.TiMe, teachers: tiMe.Teachers, embedding: torch.Tensor, steps: int, seed: int):
+    def __init__(self, model: tiMe.TiMe, teachers: tiMe.Teachers, embedding: torch.Tensor, steps: int, seed: int,
+                 first: str = "tested", then: str = "given"):
         super().__init__(model, teachers, list(range(len(embedding))), embedding=embedding, seed=seed)
         self.handover, self.steps = steps, torch.zeros(len(embedding), dtype=torch.long)
+        self.first, self.then = first, then
+
+    def phase(self) -> list[str]:
+        return [self.first if step < self.handover else self.then for step in self.steps.tolist()]
 
     def embedding(self) -> torch.Tensor:
-        inferred = tiMe.ZeroShotAgent.embedding(self)
-        return torch.where((self.steps < self.handover)[:, None], inferred, self.fixed_embedding)
+        given = torch.tensor([way == "given" for way in self.phase()])
+        return torch.where(given[:, None], self.fixed_embedding, tiMe.ZeroShotAgent.embedding(self))
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        actions = super().act(obs)
+        taught = [i for i, way in enumerate(self.phase()) if way == "teacher"]
+        if taught:
+            actions[taught] = self.teachers.act(obs[taught], taught)
+        return actions
 
     def observe(self, obs, actions, rewards, next_obs, episode_over) -> None:
         super().observe(obs, actions, rewards, next_obs, episode_over)
@@ -106,22 +125,29 @@ def main() -> None:
         returns = tiMe.run_episodes(recording, config["env_id"], env_kwargs, args.episodes, seed)["returns"].mean(1)
         print(f"{name}: tiMe as tested, train return {returns.mean():.1f}, "
               f"vs teacher {np.nanmean((returns - random) / gap):.2f}", flush=True)
+        spacing = (own[1:] - own[:-1]).norm(dim=1).mean()
         for step, embedding in recording.recorded.items():
             reached = ~torch.isnan(embedding[:, 0])
             if not reached.any():  # every first episode ended before this step
                 continue
-            read = torch.cdist(embedding[reached], own).argmin(1).numpy()
-            error = np.abs(read - np.arange(k)[reached.numpy()])
+            distances = torch.cdist(embedding[reached], own)
+            nearest, read = distances.min(1)
+            error = np.abs(read.numpy() - np.arange(k)[reached.numpy()])
             print(f"   step {step:4d}: read {error.mean():5.2f} spacings off (at most {error.max()}), "
-                  f"exact on {np.mean(error == 0):.2f} ({int(reached.sum())} tasks)")
+                  f"exact on {np.mean(error == 0):.2f}, {(nearest / spacing).mean():5.2f} neighbour "
+                  f"distances from the nearest buffer embedding ({int(reached.sum())} tasks)")
 
         neighbour = [i + 1 if i + 1 < k else i - 1 for i in range(k)]
-        handovers = {"its own buffer embedding": (own, 0), "a neighbour's": (own[neighbour], 0),
-                     **{f"as tested, its own after {t}": (own, t) for t in args.handover}}
-        for label, (embedding, steps) in handovers.items():
-            agent = GivenAfter(model, teachers, embedding, steps, seed)
+        handovers = {"its own buffer embedding": (own, 0, "tested", "given"),
+                     "a neighbour's": (own[neighbour], 0, "tested", "given")}
+        for t in args.handover:
+            handovers |= {f"as tested, its own after {t}": (own, t, "tested", "given"),
+                          f"as tested, the teacher after {t}": (own, t, "tested", "teacher"),
+                          f"the teacher, as tested after {t}": (own, t, "teacher", "tested")}
+        for label, (embedding, steps, first, then) in handovers.items():
+            agent = GivenAfter(model, teachers, embedding, steps, seed, first, then)
             returns = tiMe.run_episodes(agent, config["env_id"], env_kwargs, args.episodes, seed)["returns"].mean(1)
-            print(f"   {label:<30} train return {returns.mean():8.1f}  "
+            print(f"   {label:<34} train return {returns.mean():8.1f}  "
                   f"vs teacher {np.nanmean((returns - random) / gap):5.2f}", flush=True)
 
 

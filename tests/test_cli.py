@@ -1,10 +1,13 @@
 import ast
 import json
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 from helpers import ROOT, assert_bad_input, invoke
 
+import cli
+import pipeline
 import sac
 
 
@@ -105,3 +108,19 @@ def test_imports_run_one_way():
         assert imported(ROOT / f"{name}.py") <= may, name
     for script in (ROOT / "bench").glob("*.py"):
         assert "cli" not in imported(script), script.name
+
+
+def test_auto_precision_is_bf16_only_where_a_preset_asks_and_the_hardware_has_bf16_units(monkeypatch, capsys):
+    for units, expected in ((True, "bf16"), (False, "fp32")):
+        monkeypatch.setattr(pipeline, "bf16_matrix_units", lambda device, units=units: units)
+        assert pipeline.resolve_precision("auto", "default", "halfcheetah", "cpu") == expected
+        assert pipeline.resolve_precision("auto", "default", "point", "cpu") == "fp32"
+        assert pipeline.resolve_precision("bf16", "default", "point", "cpu") == "bf16"  # asked for, it is taken
+    # a bf16 run on a CPU without the units (begun elsewhere, or asked for) says what it will cost
+    run = SimpleNamespace(path=ROOT / "runs" / "x", config={"mdps": 4, "preset": "default", "device": "cpu",
+                                                            "precision": "bf16"})
+    cli.announce(run)
+    assert "no bf16 units" in capsys.readouterr().out
+    monkeypatch.setattr(pipeline, "bf16_matrix_units", lambda device: True)
+    cli.announce(run)
+    assert "warning" not in capsys.readouterr().out
