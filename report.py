@@ -384,7 +384,8 @@ def embedding_pc1(run: Path) -> dict | None:
     """The inferred MDP embedding's first principal component over tiMe's evaluation steps, per
     evaluated task in order of the task value: its mean and std, whether the task is a train task,
     the share of variance it explains, whether its mean is strictly monotone in the task value (the
-    sign of PC1 is arbitrary; unseen tasks included) and the rank correlation between the two."""
+    sign of PC1 is arbitrary; unseen tasks included), how many steps between neighbouring tasks go
+    against its overall trend, and the rank correlation between the two."""
     data = load_eval_arrays(run, "embeddings", ("tasks", "task_index", "embeddings"))
     if not data or len(data["embeddings"]) < 2:
         return None
@@ -397,13 +398,15 @@ def embedding_pc1(run: Path) -> dict | None:
     means = np.array([pc1[data["task_index"] == i].mean() for i in index])
     steps = np.diff(means)
     ranks = np.argsort(np.argsort(means))  # the tasks are in order already: their ranks are 0, 1, ...
+    rank_correlation = float(np.corrcoef(np.arange(len(means)), ranks)[0, 1]) if len(means) > 1 else float("nan")
     return {"tasks": data["tasks"][index], "means": means,
             "stds": np.array([pc1[data["task_index"] == i].std() for i in index]),
             "seen": np.array([bool(np.isclose(data["tasks"][i], train).any()) for i in index]),
             "explained": float(singular[0] ** 2 / max((singular**2).sum(), 1e-12)),
             "monotone": bool(len(means) > 1 and ((steps > 0).all() or (steps < 0).all())),
-            "rank_correlation": float(np.corrcoef(np.arange(len(means)), ranks)[0, 1]) if len(means) > 1
-            else float("nan")}
+            # a rank correlation of +1.00 to two places can hide a handful of small reversals
+            "against_trend": int((np.sign(steps) != np.sign(rank_correlation)).sum()),
+            "rank_correlation": rank_correlation}
 
 
 def plot_embedding(run: Path, out: Path) -> Path | None:
@@ -519,8 +522,10 @@ def fidelity_table(run: Path) -> Table | None:
     pc1 = embedding_pc1(run)
     if pc1 is not None:
         caption += (f"; the embedding's first principal component is {'' if pc1['monotone'] else 'not '}monotone "
-                    f"in the task over the {len(pc1['tasks'])} evaluated tasks (rank correlation "
-                    f"{pc1['rank_correlation']:+.2f})")
+                    f"in the task over the {len(pc1['tasks'])} evaluated tasks"
+                    + ("" if pc1["monotone"] else f", {pc1['against_trend']} of {len(pc1['tasks']) - 1} steps "
+                       "between neighbouring tasks against its trend")
+                    + f" (rank correlation {pc1['rank_correlation']:+.2f})")
     table = Table(title=f"what tiMe kept of its teachers: {run.name}", box=box.SIMPLE_HEAD, caption=caption)
     table.add_column("train task", justify="right")
     for _, title, _ in columns:

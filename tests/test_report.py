@@ -154,6 +154,7 @@ def test_embedding_pc1_is_monotone_only_where_the_embedding_follows_the_task(tmp
     np.testing.assert_array_equal(pc1["tasks"], in_order)
     assert list(pc1["seen"]) == [task in TRAIN for task in in_order]
     assert pc1["monotone"] and pc1["explained"] > 0.99 and pc1["rank_correlation"] == pytest.approx(1.0)
+    assert pc1["against_trend"] == 0
     with np.load(run / "eval" / "embeddings.npz") as saved:
         data = dict(saved)
     data["embeddings"][data["task_index"] == 2, 0] = 0.6  # task 2.0 embedded between 0.5 and 1.0: it folds back
@@ -161,6 +162,7 @@ def test_embedding_pc1_is_monotone_only_where_the_embedding_follows_the_task(tmp
     folded = report.embedding_pc1(run)
     # ranks 0 1 2 4 5 3: Spearman's rho = 1 - 6 * (1 + 1 + 4) / (6 * 35)
     assert not folded["monotone"] and abs(folded["rank_correlation"]) == pytest.approx(1 - 36 / 210)
+    assert folded["against_trend"] == 1  # the one step from 2.0 down to the task above it
     (run / "model").mkdir()
     (run / "model" / "fidelity.json").write_text(json.dumps({
         "states_per_task": 4, "candidates": 10, "mean": {"q_agreement": 0.5},
@@ -169,4 +171,5 @@ def test_embedding_pc1_is_monotone_only_where_the_embedding_follows_the_task(tmp
     result = invoke("report", run)
     assert result.exit_code == 0, result.output
     shown = " ".join(result.output.split())
-    assert "principal component is not monotone in the task over the 6 evaluated tasks" in shown
+    assert ("principal component is not monotone in the task over the 6 evaluated tasks, 1 of 5 steps between "
+            "neighbouring tasks against its trend") in shown
