@@ -162,7 +162,7 @@ def test_embedding_pc1_is_monotone_only_where_the_embedding_follows_the_task(tmp
     folded = report.embedding_pc1(run)
     # ranks 0 1 2 4 5 3: Spearman's rho = 1 - 6 * (1 + 1 + 4) / (6 * 35)
     assert not folded["monotone"] and abs(folded["rank_correlation"]) == pytest.approx(1 - 36 / 210)
-    assert folded["against_trend"] == 1  # the one step from 2.0 down to the task above it
+    assert folded["against_trend"] == 1  # the one step into 2.0, from the task below it
     (run / "model").mkdir()
     (run / "model" / "fidelity.json").write_text(json.dumps({
         "states_per_task": 4, "candidates": 10, "mean": {"q_agreement": 0.5},
