@@ -399,13 +399,13 @@ def embedding_pc1(run: Path) -> dict | None:
     steps = np.diff(means)
     ranks = np.argsort(np.argsort(means))  # the tasks are in order already: their ranks are 0, 1, ...
     rank_correlation = float(np.corrcoef(np.arange(len(means)), ranks)[0, 1]) if len(means) > 1 else float("nan")
+    # a rank correlation of +1.00 to two places can hide a handful of small reversals
+    against_trend = int((np.sign(steps) != np.sign(rank_correlation)).sum())
     return {"tasks": data["tasks"][index], "means": means,
             "stds": np.array([pc1[data["task_index"] == i].std() for i in index]),
             "seen": np.array([bool(np.isclose(data["tasks"][i], train).any()) for i in index]),
             "explained": float(singular[0] ** 2 / max((singular**2).sum(), 1e-12)),
-            "monotone": bool(len(means) > 1 and ((steps > 0).all() or (steps < 0).all())),
-            # a rank correlation of +1.00 to two places can hide a handful of small reversals
-            "against_trend": int((np.sign(steps) != np.sign(rank_correlation)).sum()),
+            "monotone": len(means) > 1 and against_trend == 0, "against_trend": against_trend,
             "rank_correlation": rank_correlation}
 
 
