@@ -51,7 +51,8 @@ def _doc(default, help: str):
 
 @dataclass
 class BCQConfig:
-    """Hyperparameters of BCQ (Fujimoto's continuous_BCQ, with the paper's lr 3e-4)."""
+    """Hyperparameters of BCQ (Fujimoto's continuous_BCQ, with the paper's lr 3e-4; acting proposes
+    10 actions, as his first BCQ.py did, where continuous_BCQ proposes 100)."""
 
     updates: int = _doc(50_000, "gradient steps per MDP")
     batch_size: int = _doc(100, "transitions per MDP in each minibatch")
@@ -62,7 +63,7 @@ class BCQConfig:
     gamma: float = _doc(0.99, "discount factor")
     tau: float = _doc(0.005, "Polyak rate of the target networks")
     lmbda: float = _doc(0.75, "weight of min(Q1, Q2) against max(Q1, Q2) in the target")
-    phi: float = _doc(0.05, "largest perturbation, as a fraction of the action range")
+    phi: float = _doc(0.05, "largest perturbation, as a fraction of the action bound max_action")
     target_candidates: int = _doc(10, "actions proposed at the next state for the target")
     act_candidates: int = _doc(10, "actions proposed when acting")
     kl_weight: float = _doc(0.5, "weight of the VAE's KL term")
@@ -163,9 +164,9 @@ class Generator(nn.Module):
         return self.max_action * torch.tanh(self.decoder(torch.cat([obs, z], -1)))
 
 
-def sample_latent(shape, device) -> torch.Tensor:
+def sample_latent(shape, device, generator: torch.Generator | None = None) -> torch.Tensor:
     """Decoder latents for proposing actions: N(0, 1) clipped to +-0.5, as BCQ does."""
-    return torch.randn(shape, device=device).clamp(-0.5, 0.5)
+    return torch.randn(shape, device=device, generator=generator).clamp(-0.5, 0.5)
 
 
 class BCQ(nn.Module):

@@ -108,10 +108,10 @@ def results_table(run: pipeline.Run) -> Table:
 def print_tables(run: pipeline.Run) -> None:
     """The results table (none for a run with no env), then what the distillation kept of its teachers
     and the diagnosis, where the run has them."""
-    if not run.offline:
-        console.print(results_table(run))
-    for make in (report.fidelity_table, report.diagnosis_table, report.visits_table):
-        table = pipeline.checked(make, run.path)
+    tables = [] if run.offline else [results_table(run)]
+    tables += [pipeline.checked(make, run.path) for make in (report.fidelity_table, report.diagnosis_table,
+                                                              report.visits_table)]
+    for table in tables:  # built first: a damaged record stops the report before it prints half
         if table is not None:
             console.print(table)
 
@@ -272,7 +272,8 @@ def distill(run: Path = typer.Argument(..., help="a run folder with teachers"), 
 @app.command()
 def evaluate(
     run: Path = typer.Argument(..., help="a run folder with a distilled model"),
-    task: list[float] = typer.Option(None, "--task", help="task value(s) to test (default: train and test tasks)"),
+    task: list[float] = typer.Option(None, "--task",
+                                     help="task value(s) to test (default: train, test and sweep tasks)"),
     episodes: int = typer.Option(None, help="episodes per task (default: the preset's)"),
     oracle: bool = typer.Option(False, "--oracle", help="first train the oracle (SAC from scratch on each "
                                 "test task, the collect budget) if the run has none"),

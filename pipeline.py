@@ -466,16 +466,19 @@ def family_of(config: dict) -> envs.Family:
 
 
 def read_json(path: Path, what: str, recover: str):
-    """A JSON file of the run's bookkeeping; a missing one is None, a damaged one BadInput that says
+    """A JSON object of the run's bookkeeping; a missing one is None, a damaged one BadInput that says
     how to recover (never silently read as empty)."""
     try:
-        return json.loads(path.read_bytes().decode())
+        found = json.loads(path.read_bytes().decode())
     except FileNotFoundError:
         return None
     except OSError as e:
         raise BadInput(f"cannot read {path}: {e.strerror}") from None
     except ValueError as e:  # not UTF-8, or not JSON
         raise BadInput(f"{path} is damaged ({str(e).splitlines()[0]}): {what}; {recover}") from None
+    if not isinstance(found, dict):
+        raise BadInput(f"{path} is damaged (not a JSON object): {what}; {recover}")
+    return found
 
 
 def read_config(path: Path) -> dict:
@@ -484,9 +487,32 @@ def read_config(path: Path) -> dict:
                        "restore it, or start the run again in a new folder")
     if config is None:
         raise BadInput(f"{path} is not a bmrl run folder (no config.json)")
-    if not isinstance(config, dict) or config.get("bmrl_run") != 1:
+    if config.get("bmrl_run") != 1:
         raise BadInput(f"{path} is not a bmrl run folder (config.json is not a bmrl run's)")
+    if "phases" in config:
+        check_phase_settings(path, config["phases"])
     return config
+
+
+def check_phase_settings(path: Path, phases: dict) -> None:
+    """Build every phase's settings as the phase will, so that a setting a user mistyped or set out
+    of range in config.json is one line before any work, not a traceback an hour into the run."""
+    try:
+        teacher = phases["extract"]["teacher"]
+        parts = [("collect", sac.SACConfig, phases["collect"]),
+                 ("extract.batch_sac.sac", sac.SACConfig, phases["extract"]["batch_sac"]["sac"]),
+                 ("distill", tiMe.TiMeConfig, phases["distill"])]
+        parts.append(("extract.teacher.bcq", bcq.BCQConfig, teacher["bcq"]) if teacher["kind"] == "bcq" else
+                     ("extract.teacher.sac", sac.SACConfig, teacher["sac"]))
+    except (KeyError, TypeError) as e:
+        why = f"no {e}" if isinstance(e, KeyError) else e
+        raise BadInput(f"{path}/config.json: its phase settings are damaged ({why}): restore them, "
+                       "or start the run again in a new folder") from None
+    for name, settings_class, settings in parts:
+        try:
+            settings_class(**settings)
+        except (TypeError, ValueError) as e:
+            raise BadInput(f"{path}/config.json: phases.{name}: {e}") from None
 
 
 def refuse_diverged(name: str, network: torch.nn.Module) -> None:
@@ -706,8 +732,7 @@ class Run:
         done = read_json(path, "it records which phases are finished", recover)
         if done is None:
             return {}
-        if not isinstance(done, dict) or not all(name in PHASE_NAMES and isinstance(mark, dict)
-                                                 for name, mark in done.items()):
+        if not all(name in PHASE_NAMES and isinstance(mark, dict) for name, mark in done.items()):
             raise BadInput(f"{path} is damaged (not a record of finished phases); {recover}")
         return done
 
@@ -783,16 +808,17 @@ class Run:
                            f"{self.config['env_id']}; re-run the phase that wrote {file}")
         return agent
 
+    def teachers(self) -> tiMe.Teachers:
+        """Phase 1's K teachers, one per train MDP."""
+        return self.weights("teachers", "teachers/teachers.safetensors", tiMe.load_teachers, self.config["mdps"])
+
     def model(self) -> tiMe.TiMe:
         """tiMe's weights, acting as config.json's distill settings say now: how many proposals it
         ranks and which context it acts on are read at every evaluation, not frozen at distillation,
         so a run re-evaluated after editing them acts on the new ones."""
         model = self.weights("model", "model/time.safetensors", tiMe.load_model)
-        settings = self.config["phases"]["distill"]
-        try:
-            model.config = replace(model.config, **{key: settings[key] for key in ACTING if key in settings})
-        except ValueError as e:
-            raise BadInput(f"{self.path / 'config.json'}: {e}") from e
+        settings = self.config["phases"]["distill"]  # checked when config.json was read
+        model.config = replace(model.config, **{key: settings[key] for key in ACTING if key in settings})
         return model
 
 
@@ -1166,7 +1192,7 @@ def distill(run: Run, progress: Progress) -> None:
     what the model kept of its teachers on the held-out share to model/fidelity.json."""
     batches = run.teacher_batches(progress)
     _, _, max_action = run.spaces()
-    teachers = run.weights("teachers", "teachers/teachers.safetensors", tiMe.load_teachers, len(batches))
+    teachers = run.teachers()
     cfg = tiMe.TiMeConfig(**run.config["phases"]["distill"])
     seed = run.seed("distill")
     train, held_out = tiMe.split_holdout(batches, cfg.holdout_fraction, seed)
@@ -1186,8 +1212,7 @@ def distill(run: Run, progress: Progress) -> None:
     run.folder("curves")
     run.write("curves/distill.csv", ",".join(columns) + "\n" + "".join(
         ",".join(f"{row[c]:.6g}" for c in columns) + "\n" for row in curve))
-    kept = tiMe.fidelity(model, teachers, held_out if cfg.holdout_fraction > 0 else train, train,
-                         run.config["train_tasks"], seed)
+    kept = tiMe.fidelity(model, teachers, held_out, train, run.config["train_tasks"], seed)
     # which part of each batch it was distilled on: what diagnose must split the same way
     kept["recent_fraction"] = run.recent_fraction
     run.write("model/fidelity.json", kept)
@@ -1318,6 +1343,11 @@ def rows_of(tasks: list[float], among: list[float]) -> list[int]:
     return [int(np.argmin(np.abs(np.asarray(among) - t))) for t in tasks]
 
 
+def random_policy(rng: np.random.Generator, max_action: float, act_dim: int) -> tiMe.MemorylessPolicy:
+    """Uniform random actions: the floor every normalized score starts from."""
+    return tiMe.MemorylessPolicy(lambda o: rng.uniform(-max_action, max_action, (len(o), act_dim)))
+
+
 def evaluation_methods(run: Run, tasks: list[float], seed: int) -> tuple[dict, sac.SAC]:
     """Each method's policy and the tasks it is evaluated on (the teachers and the oracle only on
     the tasks they were trained on; tiMe and the context-free baselines everywhere), and the Batch
@@ -1325,7 +1355,7 @@ def evaluation_methods(run: Run, tasks: list[float], seed: int) -> tuple[dict, s
     config = run.config
     _, act_dim, max_action = run.spaces()
     model = run.model()
-    teachers = run.weights("teachers", "teachers/teachers.safetensors", tiMe.load_teachers, config["mdps"])
+    teachers = run.teachers()
     batch_sac_agent = run.weights("Batch SAC baseline", "baselines/batch_sac.safetensors", sac.load_agent, 1)
     seen = [t for t in tasks if split_of(t, config) == "train"]
     seen_rows = rows_of(seen, config["train_tasks"])
@@ -1343,8 +1373,7 @@ def evaluation_methods(run: Run, tasks: list[float], seed: int) -> tuple[dict, s
         tested = [t for t in tasks if any(np.isclose(t, config["test_tasks"]))]
         tested_rows = rows_of(tested, config["test_tasks"])
         methods["oracle"] = (tiMe.MemorylessPolicy(lambda o: oracle.act(o, tested_rows)), tested)
-    methods["random"] = (tiMe.MemorylessPolicy(lambda o: rng.uniform(-max_action, max_action, (len(o), act_dim))),
-                         tasks)
+    methods["random"] = (random_policy(rng, max_action, act_dim), tasks)
     return methods, batch_sac_agent
 
 
@@ -1443,8 +1472,7 @@ def diagnosis(run: Run, model: tiMe.TiMe, teachers: tiMe.Teachers, batches: list
     context = ("its whole episode" if model.config.test_context == "episode"
                else f"its last {model.config.recent_context_size}")
     policies["tiMe as tested"] = (own, "Q_S", f"zero, then {context}", tiMe.ZeroShotAgent(model, teachers.k, seed))
-    policies["random"] = ("uniform", "", "", tiMe.MemorylessPolicy(
-        lambda o: rng.uniform(-max_action, max_action, (len(o), act_dim))))
+    policies["random"] = ("uniform", "", "", random_policy(rng, max_action, act_dim))
     env_kwargs = [{config["parameter"]: t} for t in config["train_tasks"]]
     bar = progress.bar("diagnose", len(policies))
     results = {}
@@ -1474,8 +1502,6 @@ def diagnosis(run: Run, model: tiMe.TiMe, teachers: tiMe.Teachers, batches: list
     return result
 
 
-VISIT_COLUMNS = ("distance_to_data", "generator_error", "generator_teacher_to_average", "generator_spread",
-                 "generator_teacher_spread", "perturbation_error", "perturbation_size", "q_agreement", "q_regret")
 
 
 def fidelity_at_visits(model: tiMe.TiMe, teachers: tiMe.Teachers, batches: list[dict[str, np.ndarray]],
@@ -1507,7 +1533,8 @@ def fidelity_at_visits(model: tiMe.TiMe, teachers: tiMe.Teachers, batches: list[
         picked = [row for row, k in zip(per_task[source], keep) if k]
         if picked:
             rows.append({"states": name, "tasks": len(picked),
-                         **{c: float(np.mean([row[c] for row in picked])) for c in VISIT_COLUMNS}})
+                         **{c: float(np.mean([row[c] for row in picked]))
+                            for c in ("distance_to_data", *report.VISIT_MEASURES)}})
     return rows
 
 
@@ -1519,7 +1546,7 @@ def diagnose(run: Run, progress: Progress, episodes: int | None = None) -> None:
         return
     batches = run.distilled_batches(progress)
     model = run.model()
-    teachers = run.weights("teachers", "teachers/teachers.safetensors", tiMe.load_teachers, run.config["mdps"])
+    teachers = run.teachers()
     train, held_out = tiMe.split_holdout(batches, model.config.holdout_fraction, run.seed("distill"))
     result = diagnosis(run, model, teachers, train, held_out, progress, checked_episodes(episodes, run.config))
     run.folder("eval")

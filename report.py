@@ -100,10 +100,15 @@ def teacher_references(records: list[dict]) -> dict[float, float]:
 
 
 def save(fig, path: Path) -> Path:
+    """A figure drawn whole or not at all: a failed write (disk full) leaves the old PNG and no
+    temp file behind."""
     tmp = path.with_name(path.name + ".tmp")
-    fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    os.replace(tmp, path)
+    try:
+        fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight")
+        os.replace(tmp, path)
+    finally:
+        plt.close(fig)
+        tmp.unlink(missing_ok=True)
     return path
 
 
@@ -463,15 +468,25 @@ def make_plots(run: Path) -> list[Path]:
     return [p for p in drawn if p is not None]
 
 
+# What the report reads of each record a phase writes: a file without them is damaged.
+RECORD_KEYS = {"model/fidelity.json": ("states_per_task", "candidates", "mean", "per_task", "probe"),
+               "eval/diagnosis.json": ("tasks", "rows")}
+
+
 def load_json(run: Path, name: str) -> dict | None:
-    """A JSON file of the run (None if absent); ValueError if it is damaged."""
+    """One of the run's records (None if absent); ValueError if it is damaged."""
     path = run / name
     if not path.exists():
         return None
     try:
-        return json.loads(path.read_text())
+        found = json.loads(path.read_text())
     except (OSError, ValueError) as e:
         raise ValueError(f"{path}: not a readable JSON file ({e})") from None
+    if not isinstance(found, dict):
+        raise ValueError(f"{path} is damaged (not a JSON object): re-run the phase that wrote it")
+    if missing := [key for key in RECORD_KEYS[name] if key not in found]:
+        raise ValueError(f"{path} is damaged (it lacks {', '.join(missing)}): re-run the phase that wrote it")
+    return found
 
 
 def evaluation_probe_r2(run: Path, fidelity: dict) -> dict[str, float]:
@@ -573,11 +588,12 @@ def diagnosis_table(run: Path) -> Table | None:
     return table
 
 
+# The measures of the fidelity file that the diagnosis repeats where the policies go
+# (pipeline.fidelity_at_visits), besides each source's distance to the data.
+VISIT_MEASURES = ("generator_error", "generator_teacher_to_average", "generator_spread", "generator_teacher_spread",
+                  "perturbation_error", "perturbation_size", "q_agreement", "q_regret")
 VISIT_COLUMNS = [("tasks", "tasks", "{:d}"), ("distance_to_data", "distance to data (stds)", "{:.2f}")] + [
-    column for column in FIDELITY_COLUMNS if column[0] in ("generator_error", "generator_teacher_to_average",
-                                                           "generator_spread", "generator_teacher_spread",
-                                                           "perturbation_error", "perturbation_size",
-                                                           "q_agreement", "q_regret")]
+    column for column in FIDELITY_COLUMNS if column[0] in VISIT_MEASURES]
 
 
 def visits_table(run: Path) -> Table | None:

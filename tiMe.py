@@ -37,7 +37,6 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
 import torch
 import torch.nn as nn
@@ -115,7 +114,7 @@ class TiMeConfig:
                                    "teachers (not in the paper; off in every preset: 0.3 on halfcheetah lost return)")
     shooting_candidates: int = _doc(100, "random actions per step when acting by random shooting")
     act_candidates: int = _doc(10, "G_S proposals per step when acting BCQ's way")
-    phi: float = _doc(0.05, "largest perturbation of xi_S, as a fraction of the action range "
+    phi: float = _doc(0.05, "largest perturbation of xi_S, as a fraction of the action bound max_action "
                             "(distilling from BCQ teachers sets it to theirs)")
     holdout_fraction: float = _doc(0.02, "share of each MDP's transitions kept out of training, on which "
                                          "the fidelity to the teachers is measured")
@@ -315,15 +314,17 @@ def load_teachers(path: str | Path, device: str = "cpu") -> Teachers:
 def split_holdout(batches: list[dict[str, np.ndarray]], fraction: float, seed: int
                   ) -> tuple[list[dict[str, np.ndarray]], list[dict[str, np.ndarray]]]:
     """Each MDP's batch cut at random into the transitions the distillation learns from and a
-    held-out share (at least one transition when ``fraction`` > 0, and never the last two) on which
-    its fidelity to the teachers is measured."""
+    held-out share on which its fidelity to the teachers is measured: ``fraction`` of the batch, at
+    least one transition and never the last two (the distillation needs one to learn from and one
+    as context). A batch with none to spare (``fraction`` 0, or 2 transitions) is measured on the
+    transitions it learns from."""
     rng = np.random.default_rng(seed)
     train, held_out = [], []
     for batch in batches:
         n = len(batch["rewards"])
         held = min(max(1, round(fraction * n)), n - 2) if fraction > 0 else 0
         order = rng.permutation(n)
-        for out, rows in ((train, order[held:]), (held_out, order[:held])):
+        for out, rows in ((train, order[held:]), (held_out, order[:held] if held else order)):
             out.append({key: value[np.sort(rows)] for key, value in batch.items()})
     return train, held_out
 
@@ -388,13 +389,16 @@ def centred(values: torch.Tensor) -> torch.Tensor:
     return values - values.mean(-1, keepdim=True)
 
 
-def teacher_candidates(teachers: Teachers, obs: torch.Tensor, max_action: float) -> torch.Tensor:
+def teacher_candidates(teachers: Teachers, obs: torch.Tensor, max_action: float,
+                       generator: torch.Generator | None = None) -> torch.Tensor:
     """The actions each teacher's policy chooses among at ``obs`` [K, B, obs]: BCQ's proposals (G_j,
     then xi_j), or uniform random ones for random shooting."""
+    shape = obs.shape[:2]
     if not teachers.is_bcq:
-        return max_action * (2 * torch.rand(*obs.shape[:2], teachers.agent.act_dim, device=obs.device) - 1)
-    candidates = teachers.generate(obs, bcq.sample_latent((*obs.shape[:2], teachers.agent.generator.latent_dim),
-                                                          obs.device))
+        return max_action * (2 * torch.rand(*shape, teachers.agent.act_dim, generator=generator,
+                                            device=obs.device) - 1)
+    z = bcq.sample_latent((*shape, teachers.agent.generator.latent_dim), obs.device, generator)
+    candidates = teachers.generate(obs, z)
     return (candidates + teachers.perturbation(obs, candidates)).clamp(-max_action, max_action)
 
 
@@ -713,7 +717,7 @@ class ZeroShotAgent:
             uniform = torch.rand(self.n, n, model.act_dim, generator=self.generator, device=self.device)
             return model.max_action * (2 * uniform - 1)
         obs, embedding = obs[:, None].expand(-1, n, -1), embedding[:, None].expand(-1, n, -1)
-        z = torch.randn(self.n, n, model.latent_dim, generator=self.generator, device=self.device).clamp(-0.5, 0.5)
+        z = bcq.sample_latent((self.n, n, model.latent_dim), self.device, self.generator)
         candidates = model.generate(obs, z, embedding)
         return (candidates + model.perturbation(obs, candidates, embedding)).clamp(-model.max_action, model.max_action)
 
@@ -780,12 +784,7 @@ class PartSwapAgent(ZeroShotAgent):
         if self.proposer != "teacher":
             return super().propose(obs, embedding, n)
         obs = self.as_teacher_input(obs[:, None].expand(-1, n, -1))
-        z = torch.randn(self.teachers.k, n, self.model.latent_dim, generator=self.generator,
-                        device=self.device).clamp(-0.5, 0.5)
-        candidates = self.teachers.generate(obs, z)
-        candidates = (candidates + self.teachers.perturbation(obs, candidates)).clamp(
-            -self.model.max_action, self.model.max_action)
-        return candidates[self.rows]
+        return teacher_candidates(self.teachers, obs, self.model.max_action, self.generator)[self.rows]
 
     def rank(self, obs, candidates, embedding):
         if self.ranker != "teacher":
@@ -811,8 +810,7 @@ def run_episodes(policy, env_id: str, env_kwargs: list[dict], episodes: int, see
     """Roll ``policy`` out on N MDPs stepped together, ``episodes`` episodes each. Returns
     undiscounted and discounted returns [N, episodes], each env's first-episode trajectory of
     observations and, where the env reports it, the mean forward velocity [N, episodes]."""
-    envs = gym.vector.SyncVectorEnv([(lambda kw=kw: gym.make(env_id, **kw)) for kw in env_kwargs],
-                                    autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    envs = sac.make_vector_env(env_id, env_kwargs)
     n = len(env_kwargs)
     obs, _ = envs.reset(seed=seed)
     # A policy that samples from torch's global generator (BCQ's candidates) acts the same whatever

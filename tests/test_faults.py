@@ -138,6 +138,10 @@ def test_a_failed_write_is_one_line_and_leaves_no_temp_file(smoke_run, tmp_path,
     assert_error_line(result, "No space left on device")
     assert f"cannot write {run / 'eval' / 'results.json'}" in result.output
     assert snapshot(run) == before and not list(run.rglob("*.tmp"))
+    # a figure: the old PNG stays, and no temp file beside it
+    disk_full_for("returns.png")
+    assert_error_line(invoke("report", run), "No space left on device")
+    assert snapshot(run) == before and not list(run.rglob("*.tmp"))
     # inside a phase, through an algorithm file's own save: the phase is not marked done
     disk_full_for("task_01.npz")
     fresh = tmp_path / "fresh"
@@ -174,6 +178,35 @@ def test_a_damaged_config_is_one_line(smoke_run, tmp_path):
     assert_bad_input(invoke("evaluate", run), "config.json is damaged")
     assert_bad_input(invoke("run", "point", "--preset", "smoke", "--out", run), "config.json is damaged")
     assert snapshot(run) == before
+
+
+def test_a_mistyped_or_out_of_range_setting_in_config_is_one_line(smoke_run, tmp_path):
+    run = copy_of(smoke_run, tmp_path)
+    original = json.loads((run / "config.json").read_text())
+    edits = [(("distill", "holdout_fraction"), 1.0, "phases.distill: holdout_fraction must be in [0, 1)"),
+             (("collect", "polcy_lr"), 1e-3,
+              "phases.collect: SACConfig.__init__() got an unexpected keyword argument 'polcy_lr'")]
+    for (phase, key), value, message in edits:
+        config = json.loads(json.dumps(original))
+        config["phases"][phase][key] = value
+        (run / "config.json").write_text(json.dumps(config))
+        before = snapshot(run)
+        for args in (("evaluate", run), ("distill", run), ("run", "point", "--preset", "smoke", "--out", run)):
+            assert_bad_input(invoke(*args), message)
+        assert snapshot(run) == before
+    del original["phases"]["extract"]["teacher"]
+    (run / "config.json").write_text(json.dumps(original))
+    assert_bad_input(invoke("report", run), "phase settings are damaged (no 'teacher')")
+
+
+def test_a_record_that_parses_but_is_not_the_phase_s_is_one_line(smoke_run, tmp_path):
+    run = copy_of(smoke_run, tmp_path)
+    (run / "model" / "fidelity.json").write_text("[1, 2]")
+    assert_bad_input(invoke("report", run), "fidelity.json is damaged (not a JSON object)")
+    assert_bad_input(invoke("diagnose", run), "fidelity.json is damaged (not a JSON object)")
+    run = copy_of(smoke_run, tmp_path, "second")
+    (run / "eval" / "diagnosis.json").write_text(json.dumps({"tasks": [0.0]}))
+    assert_bad_input(invoke("report", run), "diagnosis.json is damaged (it lacks rows)")
 
 
 def test_evaluate_reads_what_it_merges_into_before_it_writes(smoke_run, tmp_path):

@@ -259,8 +259,8 @@ def test_acting_settings_are_read_from_the_run_s_config_at_every_evaluation(smok
     assert {r["acting"]["test_context"] for r in records if r["method"] == "tiMe"} == {"episode"}
     config["phases"]["distill"]["test_context"] = "last"
     (run_path / "config.json").write_text(json.dumps(config))
-    with pytest.raises(pipeline.BadInput, match="config.json: test_context must be one of recent, episode"):
-        pipeline.Run.open(run_path, "cpu").model()
+    with pytest.raises(pipeline.BadInput, match="config.json: phases.distill: test_context must be one of recent"):
+        pipeline.Run.open(run_path, "cpu")  # refused as the run is opened, before any rollout
 
 
 def test_distill_writes_each_loss_curve_and_what_it_kept_of_the_teachers(smoke_run, halfcheetah_smoke):

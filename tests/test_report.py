@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from helpers import invoke
 
+import pipeline
 import report
 
 TRAIN, TEST = [0.0, 1.0, 2.0], [0.5, 1.5]
@@ -23,7 +24,7 @@ def fabricated_run(path, tiMe_test_returns=(-100.0, -100.0)):
     (path / "config.json").write_text(json.dumps({
         "bmrl_run": 1, "family": "halfcheetah", "env_id": "bmrl/HalfCheetahVel-v0", "parameter": "target_velocity",
         "mdps": 3, "train_tasks": TRAIN, "test_tasks": TEST, "preset": "smoke", "seed": 0, "device": "cpu",
-        "phases": {}}))
+        "phases": pipeline.phase_settings("smoke", "halfcheetah")}))
     (path / "phases.json").write_text(json.dumps({p: {"wall_s": 1.0} for p in
                                                   ("collect", "extract", "distill", "oracle", "evaluate")}))
     records = []

@@ -247,6 +247,8 @@ def test_a_distillation_resumed_with_running_loss_scales_equals_an_uninterrupted
 
 
 def test_holdout_split_is_disjoint_complete_and_never_empty():
+    """Held out: a share, at least one transition, never the last two; a batch with none to spare
+    is measured on the transitions it learns from rather than on nothing."""
     batches = random_batches(2, 100, 3, 1)
     train, held_out = tiMe.split_holdout(batches, 0.05, seed=0)
     for whole, kept, held in zip(batches, train, held_out):
@@ -255,6 +257,11 @@ def test_holdout_split_is_disjoint_complete_and_never_empty():
         np.testing.assert_array_equal(joined, np.sort(whole["rewards"]))
     tiny = tiMe.split_holdout(random_batches(1, 3, 3, 1), 0.01, seed=0)
     assert len(tiny[1][0]["rewards"]) == 1 and len(tiny[0][0]["rewards"]) == 2
+    pair = random_batches(1, 2, 3, 1)
+    for fraction in (0.0, 0.5):
+        train, measured = tiMe.split_holdout(pair, fraction, seed=0)
+        np.testing.assert_array_equal(train[0]["rewards"], pair[0]["rewards"])
+        np.testing.assert_array_equal(measured[0]["rewards"], pair[0]["rewards"])
 
 
 def test_fidelity_sees_a_generator_conditioned_on_the_mdp():
