@@ -72,7 +72,9 @@ def task_slice(batched: torch.nn.Module, k: int, shared: tuple[str, ...] = ()) -
 def assert_updates_like_lone_agents(batched, make_lone, sample, steps: int, shared: tuple[str, ...] = ()) -> None:
     """The batched-against-lone check: after ``steps`` updates on the minibatches of ``sample()``, each
     agent k of ``batched`` has the losses and weights of a lone agent (``make_lone()``, K = 1) that
-    started from agent k's weights and was updated on slice k of the same minibatches."""
+    started from agent k's weights and was updated on slice k of the same minibatches; and every
+    trained weight moved (an update that never stepped would leave both sides equal)."""
+    start = {name: p.detach().clone() for name, p in batched.named_parameters() if p.requires_grad}
     lones = []
     for j in range(batched.k):
         lone = make_lone()
@@ -87,6 +89,9 @@ def assert_updates_like_lone_agents(batched, make_lone, sample, steps: int, shar
     for j, lone in enumerate(lones):
         for name, value in task_slice(batched, j, shared).items():
             torch.testing.assert_close(lone.state_dict()[name], value, rtol=1e-5, atol=1e-6, msg=name)
+    for name, p in batched.named_parameters():
+        if name in start:
+            assert not torch.equal(p, start[name]), f"{name} did not move"
 
 
 def assert_close_to_plain(fast: torch.nn.Module, plain: torch.nn.Module, start: dict[str, torch.Tensor]) -> None:

@@ -48,6 +48,8 @@ def test_a_user_env_run_resumes_and_its_folder_opens_as_any_other(drift_run):
     assert other.exit_code == 2 and "holds another run" in other.output
     result = invoke("evaluate", drift_run, "--task", "0.02", "--episodes", "1")
     assert result.exit_code == 0, result.output
+    records = json.loads((drift_run / "eval" / "results.json").read_text())
+    assert [r["split"] for r in records if r["method"] == "tiMe" and r["task"] == pytest.approx(0.02)] == ["sweep"]
     assert_bad_input(invoke("evaluate", drift_run, "--task", "0.5"), "outside user_env:Drift-v0's interval")
 
 

@@ -14,8 +14,9 @@ import sac
 def test_families_table_lists_every_family():
     result = invoke("families")
     assert result.exit_code == 0
-    for name in ("point", "hopper", "halfcheetah"):
-        assert name in result.output
+    rows = {line.split()[0]: line for line in result.output.splitlines() if line.strip()}
+    for fam in pipeline.FAMILIES.values():
+        assert fam.env_id in rows[fam.name], result.output
 
 
 @pytest.fixture(scope="module")

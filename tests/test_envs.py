@@ -32,8 +32,8 @@ def test_ids_resolve_to_this_file():
         assert Path(sys.modules[type(env.unwrapped).__module__].__file__).resolve() == ROOT / "envs.py"
         assert env.spec.max_episode_steps == fam.episode_length
         # the spec must rebuild the same task
-        again = gym.make(fam.make(fam.low).spec)
-        assert getattr(again.unwrapped, fam.parameter) == fam.low
+        again = gym.make(fam.make(fam.high).spec)  # high: no family's default task
+        assert getattr(again.unwrapped, fam.parameter) == fam.high
 
 
 def test_point_reward_is_minus_distance_after_the_move():

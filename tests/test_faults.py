@@ -51,9 +51,9 @@ def assert_error_line(result, fragment):
 def test_a_second_writer_is_refused_and_a_killed_writer_s_lock_is_taken_over(smoke_run, tmp_path):
     run = copy_of(smoke_run, tmp_path)
     holder = subprocess.Popen(
-        [sys.executable, "-c", "import sys, time; from pathlib import Path; sys.path.insert(0, sys.argv[1]); "
-         "import pipeline; pipeline.Run.open(Path(sys.argv[2]), 'cpu'); print('locked', flush=True); time.sleep(120)",
-         str(ROOT), str(run)], stdout=subprocess.PIPE, text=True)
+        [sys.executable, "-c", "import sys; from pathlib import Path; sys.path.insert(0, sys.argv[1]); "
+         "import pipeline; pipeline.Run.open(Path(sys.argv[2]), 'cpu'); print('locked', flush=True); sys.stdin.read()",
+         str(ROOT), str(run)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)  # holds it until killed
     try:
         assert holder.stdout.readline().strip() == "locked"
         before = snapshot(run)

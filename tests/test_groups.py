@@ -81,11 +81,19 @@ def test_groups_have_seeds_of_their_own_and_leave_one_batched_file(grouped, tmp_
     assert not (grouped / "groups").exists()  # the groups' marks and files are gone once merged
     teachers = sac.load_agent(grouped / "teachers" / "teachers.safetensors")
     assert teachers.k == 3
-    # one group is the run without groups; two groups are two models with seeds of their own
-    one = tmp_path / "one"
+    # one group is the run without groups, byte for byte
+    one, single = tmp_path / "one", tmp_path / "single"
     assert invoke("collect", "point", "--preset", "smoke", "--out", one).exit_code == 0
-    first, second = (sac.load_batch(path / "buffers" / "task_00.npz") for path in (one, grouped))
-    assert not np.array_equal(first["actions"], second["actions"])
+    assert invoke("collect", "point", "--preset", "smoke", "--groups", "1", "--out", single).exit_code == 0
+    for k in range(3):
+        name = f"buffers/task_{k:02d}.npz"
+        assert (single / name).read_bytes() == (one / name).read_bytes(), name
+    # groups of one MDP each: their first actions are uniform draws before learning starts, so only
+    # seeds of their own can tell them apart
+    apart = tmp_path / "apart"
+    assert invoke("collect", "point", "--preset", "smoke", "--groups", "3", "--out", apart).exit_code == 0
+    first, second = (sac.load_batch(apart / "buffers" / f"task_{k:02d}.npz") for k in (0, 1))
+    assert not np.array_equal(first["actions"][:100], second["actions"][:100])
     assert_bad_input(invoke("collect", "point", "--preset", "smoke", "--groups", "4", "--out", tmp_path / "x"),
                      "--groups must be in [1, 3]")
     assert_bad_input(invoke("run", "point", "--preset", "smoke", "--groups", "3", "--out", grouped),
@@ -113,6 +121,7 @@ def test_a_grouped_collect_killed_between_groups_goes_on_with_the_missing_ones(g
     result = invoke("collect", "point", "--preset", "smoke", "--groups", "2", "--out", run)
     assert result.exit_code == 0, result.output
     assert "collect (SAC) group 1/2: already done" in result.output
+    assert "collect (SAC) group 2/2: already done" not in result.output  # it was the missing one
     for name in OUTPUTS[:3]:
         assert (run / name).read_bytes() == (grouped / name).read_bytes(), name
 

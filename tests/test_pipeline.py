@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from helpers import assert_bad_input, invoke
 
+import bcq
 import pipeline
 
 
@@ -140,7 +141,7 @@ def test_run_halfcheetah_smoke_with_bcq_teachers(halfcheetah_smoke):
     assert all("mean_velocity" in r for r in records)
     assert {r["method"] for r in records} == {"tiMe", "teacher", "oracle", "batch_sac", "bcq_merged", "random"}
     assert {r["split"] for r in records if r["method"] == "bcq_merged"} == {"train", "test", "sweep"}
-    assert (out / "teachers" / "teachers.safetensors").exists()
+    assert bcq.load_agent(out / "teachers" / "teachers.safetensors").k == 4
     assert (out / "plots" / "velocity_sweep.png").read_bytes()[:4] == b"\x89PNG"
 
 

@@ -5,7 +5,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
-from helpers import assert_close_to_plain, assert_updates_like_lone_agents, random_batches, run_alone, task_slice
+from helpers import assert_close_to_plain, assert_updates_like_lone_agents, random_batches, run_alone
 
 import envs
 import sac
@@ -28,9 +28,6 @@ def test_agent_k_of_the_batched_model_updates_like_a_lone_agent():
     assert_updates_like_lone_agents(
         batched, lambda: sac.SAC(1, obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim), config),
         lambda: buffer.sample(config.batch_size), 5, SHARED)
-    # and the agents did move
-    assert not torch.allclose(task_slice(batched, 0, SHARED)["actor.net.0.weight"],
-                              task_slice(batched, 1, SHARED)["actor.net.0.weight"])
 
 
 def test_bf16_updates_stay_close_to_fp32_with_the_critics_output_in_fp32():

@@ -268,7 +268,7 @@ def test_fidelity_sees_a_generator_conditioned_on_the_mdp():
     """Teachers that differ only by task (three random BCQ members) on the toy's random walks, whose
     rewards give the goal away: G_S must match its own teacher far better than the task-averaged one,
     keep the spread of its proposals over z, and the embedding must carry the task. An untrained
-    tiMe must not pass the same checks."""
+    G_S lies further from its teacher than the teachers lie from their average."""
     goals = [0.0, np.pi / 2, np.pi]
     batches = [random_walks(g, 40, seed=0) for g in goals]
     teacher_agent = bcq.BCQ(3, 2, 2, 1.0, replace(bcq.BCQConfig(), hidden1=32, hidden2=32, vae_hidden=32))
