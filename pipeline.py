@@ -1185,6 +1185,8 @@ def extract(run: Run, progress: Progress) -> None:
         merged_bcq = train_bcq(progress, "extract: BCQ (merged)", [merged], teacher["bcq"], max_action,
                                run.seed("bcq_merged"), config["device"], checkpoints, checkpoints.resume())
         save("merged BCQ baseline", merged_bcq, bcq.save_agent, run.folder("baselines") / "bcq_merged.safetensors")
+
+
 @phase("distill", needs="extract")
 def distill(run: Run, progress: Progress) -> None:
     """Phase 2: tiMe distils the teachers into Q_S (G_S, xi_S) with the set encoder f and E, P, on all
@@ -1500,8 +1502,6 @@ def diagnosis(run: Run, model: tiMe.TiMe, teachers: tiMe.Teachers, batches: list
             model, teachers, batches, held_out, {name: results[name]["trajectories"] for name in first},
             failed, config["train_tasks"], seed)
     return result
-
-
 
 
 def fidelity_at_visits(model: tiMe.TiMe, teachers: tiMe.Teachers, batches: list[dict[str, np.ndarray]],
