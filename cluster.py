@@ -13,6 +13,7 @@ Ray is an optional extra (``pip install -e ".[ray]"``), imported only by the ``r
 from __future__ import annotations
 
 import logging
+import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -115,6 +116,20 @@ def relay(queue, progress, bars: dict[tuple[int, int], Any]) -> None:
             progress.note(rest[0])
 
 
+def warn_if_oversubscribed(jobs: int, ray_cpus: float, cpus_per_job: float, threads: int, cores: int,
+                           progress) -> None:
+    """On a local Ray, tasks that run at once with the driver's torch threads each can ask for more
+    threads than the machine has cores, which slows them all down: two groups of halfcheetah's 8 MDPs
+    at two threads each on two cores took 3.8-5.4x as long per phase as at one thread each
+    (``bench/groups.py --oversubscribed``, BENCHMARKS.md "Groups of MDPs")."""
+    at_once = min(jobs, int(ray_cpus // cpus_per_job) if cpus_per_job > 0 else jobs)
+    if at_once > 1 and at_once * threads > cores:
+        fit = max(1, cores // at_once)
+        progress.note(f"warning: {at_once} Ray tasks at once with {threads} torch threads each on {cores} cores "
+                      f"slow each other down; run with OMP_NUM_THREADS={fit}, or --ray-cpus {threads:g} to run "
+                      "fewer at once")
+
+
 def run_on_ray(jobs: list[Job], progress, on_done, options: RayOptions) -> None:
     ray = ray_module()
     from ray.util.queue import Queue
@@ -125,10 +140,13 @@ def run_on_ray(jobs: list[Job], progress, on_done, options: RayOptions) -> None:
                      include_dashboard=False)
         except (ConnectionError, RuntimeError, ValueError) as e:
             raise ClusterError(f"Ray did not start ({str(e).splitlines()[0]})") from None
+    threads = options.threads or torch.get_num_threads()
+    if options.address is None and not os.environ.get("RAY_ADDRESS"):
+        warn_if_oversubscribed(len(jobs), ray.cluster_resources().get("CPU", 1.0), options.num_cpus, threads,
+                               os.cpu_count() or 1, progress)
     queue = Queue()
     task = ray.remote(run_job).options(num_cpus=options.num_cpus, num_gpus=options.num_gpus,
                                        max_retries=options.max_retries, retry_exceptions=True)
-    threads = options.threads or torch.get_num_threads()
     pending = {task.remote(job.work, job.args, threads, QueueProgress(queue, i)): job for i, job in enumerate(jobs)}
     bars: dict[tuple[int, int], Any] = {}
     try:

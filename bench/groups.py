@@ -2,7 +2,7 @@
 oracle, and Ray's own start-up, on a fixed short budget.
 
     python bench/groups.py [--family halfcheetah] [--mdps 8] [--groups 2] [--steps 3000] [--updates 1000] \
-        [--out bench/groups_cpu.json]
+        [--oversubscribed] [--out bench/groups_cpu.json]
 
 Two fresh run folders (runs/bench-groups-*) of the default preset with the collect (and oracle)
 budget cut to ``--steps`` env steps per MDP and the teachers and merged baselines to ``--updates``.
@@ -11,7 +11,9 @@ Ray tasks of one CPU each, at threads / G each, so that neither side oversubscri
 driver's own work, the merged baselines of extract, keeps all threads on both sides). The two sides
 therefore differ in thread count, and their bytes are not compared here (a test compares the
 engines at equal threads). Ray's start-up is timed first, on its own: ``ray.init`` and a first
-task that imports the project.
+task that imports the project. ``--oversubscribed`` adds the G groups on Ray once more at the
+driver's thread count each, as a plain ``--engine ray`` runs them: what asking for more threads than
+there are cores costs.
 """
 
 from __future__ import annotations
@@ -49,8 +51,8 @@ def ray_start_up() -> dict:
     return {"ray_init_s": round(started - start, 2), "first_task_s": round(time.perf_counter() - started, 2)}
 
 
-def prepared(args, groups: int) -> pipeline.Run:
-    out = ROOT / "runs" / f"bench-groups-{args.family}-g{groups}"
+def prepared(args, groups: int, name: str = "") -> pipeline.Run:
+    out = ROOT / "runs" / f"bench-groups-{args.family}-g{groups}{name}"
     shutil.rmtree(out, ignore_errors=True)
     run = pipeline.Run.prepare(args.family, args.mdps, "default", 0, "cpu", out, groups=groups)
     phases = run.config["phases"]
@@ -77,6 +79,7 @@ def main() -> None:
     parser.add_argument("--groups", type=int, default=2)
     parser.add_argument("--steps", type=int, default=3000)
     parser.add_argument("--updates", type=int, default=1000)
+    parser.add_argument("--oversubscribed", action="store_true")
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "groups_cpu.json")
     args = parser.parse_args()
     threads = torch.get_num_threads()
@@ -94,6 +97,12 @@ def main() -> None:
     grouped.ray.threads = max(1, threads // args.groups)  # the driver keeps all threads for its own work
     result[f"ray_g{args.groups}"] = {"threads_per_task": grouped.ray.threads, "wall_s": timed(grouped)}
     print(f"{args.groups} groups, Ray", result[f"ray_g{args.groups}"], flush=True)
+    if args.oversubscribed:
+        crowded = prepared(args, args.groups, "-crowded")
+        crowded.engine = "ray"  # each task at the driver's threads
+        result[f"ray_g{args.groups}_driver_threads"] = {"threads_per_task": threads, "wall_s": timed(crowded)}
+        print(f"{args.groups} groups, Ray, {threads} threads each", result[f"ray_g{args.groups}_driver_threads"],
+              flush=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n")
     print(f"wrote {args.out}")
 

@@ -2,6 +2,7 @@
 
 import subprocess
 import sys
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +22,19 @@ runner = CliRunner()
 def invoke(*args):
     """`bmrl ARGS...`, in-process."""
     return runner.invoke(cli.app, [str(a) for a in args])
+
+
+@contextmanager
+def one_thread():
+    """One torch thread for a run that the Ray engine's is compared with, and for the Ray run itself (a
+    task runs at the driver's count): two tasks of two threads each on two cores slow each other
+    down 3.8-5.4x (BENCHMARKS.md, "Groups of MDPs")."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def assert_bad_input(result, fragment):

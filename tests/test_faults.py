@@ -21,11 +21,8 @@ import sac
 
 
 @pytest.fixture(scope="module")
-def smoke_run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("faults") / "point"
-    result = invoke("run", "point", "--preset", "smoke", "--no-oracle", "--out", out)
-    assert result.exit_code == 0, result.output
-    return out
+def smoke_run(point_without_oracle):
+    return point_without_oracle[0]
 
 
 def snapshot(folder):

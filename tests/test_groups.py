@@ -2,6 +2,7 @@
 tasks, with the same bytes either way (pipeline.py, cluster.py)."""
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -10,9 +11,10 @@ import time
 import numpy as np
 import pytest
 import torch
-from helpers import ROOT, assert_bad_input, invoke
+from helpers import ROOT, assert_bad_input, invoke, one_thread
 
 import bcq
+import cluster
 import pipeline
 import sac
 
@@ -70,7 +72,8 @@ def test_selected_agents_act_as_the_rows_they_came_from():
 def grouped(tmp_path_factory):
     """The toy in 2 groups, serial: 2 MDPs and 1."""
     out = tmp_path_factory.mktemp("groups") / "serial"
-    result = invoke("run", "point", "--preset", "smoke", "--groups", "2", "--no-oracle", "--out", out)
+    with one_thread():
+        result = invoke("run", "point", "--preset", "smoke", "--groups", "2", "--no-oracle", "--out", out)
     assert result.exit_code == 0, result.output
     return out
 
@@ -112,13 +115,15 @@ def test_a_grouped_collect_killed_between_groups_goes_on_with_the_missing_ones(g
     run = tmp_path / "killed"
     process = subprocess.Popen([sys.executable, str(ROOT / "cli.py"), "collect", "point", "--preset", "smoke",
                                 "--groups", "2", "--out", str(run), "--checkpoint-every", "100000"],
-                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                               env={**os.environ, "OMP_NUM_THREADS": "1"})
     mark = run / "groups" / "collect_g00.json"
     while not mark.exists() and process.poll() is None:
         time.sleep(0.002)
     process.send_signal(signal.SIGKILL)
     assert process.wait() == -signal.SIGKILL, "the command ended before its first group did"
-    result = invoke("collect", "point", "--preset", "smoke", "--groups", "2", "--out", run)
+    with one_thread():
+        result = invoke("collect", "point", "--preset", "smoke", "--groups", "2", "--out", run)
     assert result.exit_code == 0, result.output
     assert "collect (SAC) group 1/2: already done" in result.output
     assert "collect (SAC) group 2/2: already done" not in result.output  # it was the missing one
@@ -136,26 +141,48 @@ def ray_started():
 
 def test_ray_gives_the_bytes_of_the_serial_engine(grouped, ray_started, tmp_path):
     run = tmp_path / "ray"
-    result = invoke("run", "point", "--preset", "smoke", "--groups", "2", "--no-oracle", "--engine", "ray",
-                    "--out", run)
+    with one_thread():
+        result = invoke("run", "point", "--preset", "smoke", "--groups", "2", "--no-oracle", "--engine", "ray",
+                        "--out", run)
     assert result.exit_code == 0, result.output
     assert "collect (SAC) group 2/2" in result.output  # each group's progress, relayed from its task
     for name in OUTPUTS:
         assert (run / name).read_bytes() == (grouped / name).read_bytes(), name
 
 
-def test_halfcheetah_groups_on_ray_equal_serial_with_bcq_teachers_and_the_oracle(ray_started, tmp_path):
-    runs = {}
-    for engine in ("serial", "ray"):
-        runs[engine] = tmp_path / engine
-        result = invoke("run", "halfcheetah", "--mdps", "4", "--preset", "smoke", "--groups", "2", "--engine", engine,
-                        "--out", runs[engine])
-        assert result.exit_code == 0, result.output
+def test_halfcheetah_groups_on_ray_equal_serial_with_bcq_teachers_and_the_oracle(halfcheetah_smoke, ray_started,
+                                                                                  tmp_path):
+    runs = {"serial": halfcheetah_smoke[0], "ray": tmp_path / "ray"}  # serial: 2 groups, one thread
+    with one_thread():
+        result = invoke("run", "halfcheetah", "--mdps", "4", "--preset", "smoke", "--groups", "2", "--engine", "ray",
+                        "--out", runs["ray"])
+    assert result.exit_code == 0, result.output
     for name in ["buffers/task_03.npz", "teachers/teachers.safetensors", "baselines/bcq_merged.safetensors",
                  "oracle/oracle.safetensors", "curves/oracle.csv", "model/time.safetensors", "eval/results.json"]:
         assert (runs["ray"] / name).read_bytes() == (runs["serial"] / name).read_bytes(), name
     assert bcq.load_agent(runs["ray"] / "teachers" / "teachers.safetensors").k == 4
     assert sac.load_agent(runs["ray"] / "oracle" / "oracle.safetensors").k == 3
+
+
+def test_a_local_ray_warns_when_its_tasks_ask_for_more_threads_than_there_are_cores():
+    class Notes(list):
+        def note(self, text):
+            self.append(text)
+
+    def notes(jobs, ray_cpus, cpus_per_job, threads, cores):
+        said = Notes()
+        cluster.warn_if_oversubscribed(jobs, ray_cpus, cpus_per_job, threads, cores, said)
+        return said
+
+    [line] = notes(2, 2.0, 1.0, 2, 2)  # two groups at two threads each on two cores
+    assert line.startswith("warning: 2 Ray tasks at once with 2 torch threads each on 2 cores")
+    assert "OMP_NUM_THREADS=1" in line and "--ray-cpus 2 " in line
+    assert "OMP_NUM_THREADS=2" in notes(8, 16.0, 1.0, 4, 16)[0]  # 8 at once of 4 threads on 16 cores
+    assert notes(2, 2.0, 1.0, 1, 2) == []  # one thread each
+    assert notes(2, 2.0, 2.0, 2, 2) == []  # each task reserves both CPUs: one at a time
+    assert notes(1, 2.0, 1.0, 2, 2) == []  # one group
+    assert notes(4, 16.0, 1.0, 4, 16) == []  # 16 threads on 16 cores
+    assert notes(3, 2.0, 0.0, 1, 2)  # tasks that reserve no CPU all run at once
 
 
 def test_a_group_that_fails_on_ray_is_one_line_naming_it(ray_started, tmp_path):

@@ -125,14 +125,6 @@ def test_bad_input_per_phase(smoke_run, tmp_path):
     assert_bad_input(invoke("extract", damaged), "task_02.npz: not a readable batch")
 
 
-@pytest.fixture(scope="module")
-def halfcheetah_smoke(tmp_path_factory):
-    out = tmp_path_factory.mktemp("hc") / "hc"
-    result = invoke("run", "halfcheetah", "--mdps", "4", "--preset", "smoke", "--out", out)
-    assert result.exit_code == 0, result.output
-    return out, result.output
-
-
 def test_run_halfcheetah_smoke_with_bcq_teachers(halfcheetah_smoke):
     out, _ = halfcheetah_smoke
     records = json.loads((out / "eval" / "results.json").read_text())
@@ -145,11 +137,10 @@ def test_run_halfcheetah_smoke_with_bcq_teachers(halfcheetah_smoke):
     assert (out / "plots" / "velocity_sweep.png").read_bytes()[:4] == b"\x89PNG"
 
 
-def test_oracle_curve_format_and_evaluate_oracle_on_a_run_without_one(tmp_path):
+def test_oracle_curve_format_and_evaluate_oracle_on_a_run_without_one(point_without_oracle, tmp_path):
     out = tmp_path / "no-oracle"
-    result = invoke("run", "point", "--preset", "smoke", "--no-oracle", "--out", out)
-    assert result.exit_code == 0, result.output
-    assert "collect (SAC): 600/600" in result.output  # no terminal: progress comes as plain lines
+    shutil.copytree(point_without_oracle[0], out)
+    assert "collect (SAC): 600/600" in point_without_oracle[1]  # no terminal: progress comes as plain lines
     records = json.loads((out / "eval" / "results.json").read_text())
     assert "oracle" not in {r["method"] for r in records} and not (out / "curves" / "oracle.csv").exists()
     result = invoke("evaluate", out, "--oracle")
@@ -305,11 +296,11 @@ def test_diagnose_swaps_tiMe_s_parts_for_the_teachers(halfcheetah_smoke, tmp_pat
     assert sum(split) == 4
     assert all(row["distance_to_data"] >= 0 and 0 <= row["q_agreement"] <= 1 for row in visits.values())
     assert "where the policies go" in output
-    again = invoke("diagnose", out, "--episodes", "1")
+    fresh = tmp_path / "fresh"  # the run is shared with other tests: diagnose a copy of it again
+    shutil.copytree(out, fresh)
+    again = invoke("diagnose", fresh, "--episodes", "1")
     assert again.exit_code == 0, again.output
     assert "tiMe's candidates, Q_j" in again.output
-    fresh = tmp_path / "fresh"
-    shutil.copytree(out, fresh)
     (fresh / "phases.json").write_text(json.dumps({"collect": {"wall_s": 1}, "extract": {"wall_s": 1}}))
     assert_bad_input(invoke("diagnose", fresh), "run `bmrl distill")
     assert_bad_input(invoke("diagnose", out, "--episodes", "0"), "--episodes must be in [1, 1000]")

@@ -81,16 +81,17 @@ def test_super_q_uses_the_context_to_match_each_teacher():
     sac.train_batch(teacher_agent, sac.ReplayBuffer.from_batches(train), 1000)
     teacher_agent.requires_grad_(False)
     teachers = tiMe.Teachers(teacher_agent)
-    # the toy's sizes from appendix B (Q_S 2 x 256)
-    distill = replace(tiMe.TiMeConfig(), updates=3000, lr=1e-3, cosine_decay=True, batch_per_task=128)
+    # the toy's sizes from appendix B (Q_S 2 x 256); RMSE against the context-free one's at 1500 updates
+    # 0.43, at 3000 0.39
+    distill = replace(tiMe.TiMeConfig(), updates=1500, lr=1e-3, cosine_decay=True, batch_per_task=128)
     model = tiMe.train(train, teachers, 1.0, distill, seed=0)
 
     # the same regression without any context: one Q(s, a) for the merged data
     sampler = tiMe.ContextSampler(train)
     plain = nn.Sequential(nn.Linear(4, 256), nn.ReLU(), nn.Linear(256, 256), nn.ReLU(), nn.Linear(256, 1))
     optimizer = torch.optim.Adam(plain.parameters(), lr=1e-3)
-    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, 3000)
-    for _ in range(3000):
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, distill.updates)
+    for _ in range(distill.updates):
         batch = sampler.sample(128, 1)
         target = (teachers.q(batch["obs"], batch["actions"]) - model.q_mean) / model.q_std
         loss = (plain(torch.cat([model.normalize_obs(batch["obs"]), batch["actions"]], -1)) - target).pow(2).mean()
