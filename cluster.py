@@ -12,8 +12,10 @@ Ray is an optional extra (``pip install -e ".[ray]"``), imported only by the ``r
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import os
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -63,6 +65,32 @@ def run_jobs(jobs: list[Job], engine: str, progress, on_done: Callable[[Job, dic
         raise ClusterError(f"unknown engine {engine!r}; choose one of {', '.join(ENGINES)}")
 
 
+# --------------------------------------------------------------------------- the process
+
+# glibc's malloc hands a large freed block back to the kernel, and the next update's tensors of the
+# same size then fault every page in again, zeroed by the kernel: at K = 29 a SAC update took 6-9k
+# minor page faults and a BCQ update 16-19k (bench/allocator.py, BENCHMARKS.md "Freed memory kept").
+# Blocks up to MMAP_THRESHOLD come from the heap instead, and the heap keeps up to TRIM_THRESHOLD of
+# freed memory, more than one update's tensors; then an update faults no page in.
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # mallopt's parameter numbers (malloc.h)
+MMAP_THRESHOLD = 32 << 20  # the ceiling of glibc's own sliding threshold on 64-bit Linux
+TRIM_THRESHOLD = 256 << 20
+
+
+def keep_freed_memory() -> bool:
+    """Have glibc keep freed memory for the next update; it changes where memory comes from, not one
+    byte of what is computed. Not on other C libraries, and not where the user set glibc's own
+    ``MALLOC_*`` or ``GLIBC_TUNABLES`` variables. Returns whether it took effect."""
+    user_set = any(name.startswith("MALLOC_") or name == "GLIBC_TUNABLES" for name in os.environ)
+    if user_set or not sys.platform.startswith("linux"):
+        return False
+    try:
+        mallopt = ctypes.CDLL("libc.so.6").mallopt
+    except (OSError, AttributeError):  # musl and other C libraries
+        return False
+    return bool(mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD)) and bool(mallopt(M_TRIM_THRESHOLD, TRIM_THRESHOLD))
+
+
 # --------------------------------------------------------------------------- Ray
 
 
@@ -77,6 +105,7 @@ def ray_module():
 def run_job(work: Callable[..., dict[str, bytes]], args: tuple, threads: int, progress) -> dict[str, bytes]:
     """A job inside a Ray worker, at the driver's thread count (Ray sets a worker's to its CPUs)."""
     torch.set_num_threads(threads)
+    keep_freed_memory()
     return work(progress, *args)
 
 

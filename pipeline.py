@@ -878,8 +878,9 @@ class Checkpoints:
 
 def phase(name: str, needs: str | None = None, note: str = "{name}: already done"):
     """The bookkeeping of every phase, written once: a phase that phases.json says is done is skipped
-    (unless ``again``), the phase it needs must be done, and it is timed and marked done once all its
-    outputs are in place."""
+    (unless ``again``), the phase it needs must be done, the process keeps freed memory
+    (``cluster.keep_freed_memory``), and the phase is timed and marked done once all its outputs are
+    in place."""
     def wrap(body):
         @functools.wraps(body)
         def run_phase(run: Run, progress: Progress, again: bool = False, **options) -> None:
@@ -888,6 +889,7 @@ def phase(name: str, needs: str | None = None, note: str = "{name}: already done
                 return
             if needs:
                 run.require(needs)
+            cluster.keep_freed_memory()
             start = time.perf_counter()
             try:
                 body(run, progress, **options)

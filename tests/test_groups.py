@@ -203,3 +203,46 @@ def test_without_ray_the_engine_says_how_to_install_it(monkeypatch, tmp_path):
     assert_bad_input(invoke("collect", "point", "--preset", "smoke", "--engine", "spark", "--out", tmp_path / "r2"),
                      "unknown engine 'spark'")
     assert not (tmp_path / "r2").exists()
+
+
+FREED_MEMORY_CHILD = """
+import hashlib, json, resource, sys
+import numpy as np, torch
+sys.path.insert(0, sys.argv[2])
+import cluster, sac
+if sys.argv[1] == "kept":
+    assert cluster.keep_freed_memory()
+torch.manual_seed(0)
+rng = np.random.default_rng(0)
+k, n, obs, act = 29, 2000, 17, 6  # halfcheetah's sizes and K
+batches = [{"obs": rng.normal(size=(n, obs)), "actions": rng.uniform(-1, 1, (n, act)), "rewards": rng.normal(size=n),
+            "next_obs": rng.normal(size=(n, obs)), "terminations": np.zeros(n), "truncations": np.zeros(n)}
+           for _ in range(k)]
+buffer = sac.ReplayBuffer.from_batches(batches)
+agent = sac.SAC(k, obs, act, -np.ones(act), np.ones(act), sac.SACConfig(hidden=128, batch_size=256))
+for _ in range(5):  # the heap grows to its peak
+    agent.update(buffer.sample(256))
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(8):
+    agent.update(buffer.sample(256))
+faults = (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / 8
+print(json.dumps({"faults": faults, "sha256": hashlib.sha256(sac.agent_bytes(agent)).hexdigest()}))
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc")
+def test_kept_freed_memory_spares_the_page_faults_of_an_update_and_changes_no_byte():
+    env = {name: value for name, value in os.environ.items() if not name.startswith("MALLOC_")}
+    env["OMP_NUM_THREADS"] = "1"
+    sides = {}
+    for side in ("default", "kept"):
+        done = subprocess.run([sys.executable, "-c", FREED_MEMORY_CHILD, side, str(ROOT)], env=env,
+                              capture_output=True, text=True, check=True)
+        sides[side] = json.loads(done.stdout.splitlines()[-1])
+    assert sides["kept"]["sha256"] == sides["default"]["sha256"]
+    assert sides["kept"]["faults"] < sides["default"]["faults"] / 10, sides
+
+
+def test_freed_memory_is_left_to_the_user_who_set_mallocs_own_variables(monkeypatch):
+    monkeypatch.setenv("MALLOC_TRIM_THRESHOLD_", "131072")
+    assert not cluster.keep_freed_memory()
