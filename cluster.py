@@ -7,7 +7,9 @@ alone, which reads no file of the run folder and returns the files it made, ``{p
 folder: bytes}``. The driver writes them, so a cluster needs no shared file system, and both engines
 give the same bytes: a job runs at the driver's torch thread count wherever it runs.
 
-Ray is an optional extra (``pip install -e ".[ray]"``), imported only by the ``ray`` engine.
+Ray is an optional extra (``pip install -e ".[ray]"``), imported only by the ``ray`` engine. Every
+process that runs a phase's work, driver or Ray worker, first has glibc keep freed memory
+(``keep_freed_memory``), which spares each update its page faults.
 """
 
 from __future__ import annotations
@@ -69,7 +71,7 @@ def run_jobs(jobs: list[Job], engine: str, progress, on_done: Callable[[Job, dic
 
 # glibc's malloc hands a large freed block back to the kernel, and the next update's tensors of the
 # same size then fault every page in again, zeroed by the kernel: at K = 29 a SAC update took 6-9k
-# minor page faults and a BCQ update 16-19k (bench/allocator.py, BENCHMARKS.md "Freed memory kept").
+# minor page faults and a BCQ update 16-19k (bench/allocator.py, BENCHMARKS.md "Freed memory kept in the heap").
 # Blocks up to MMAP_THRESHOLD come from the heap instead, and the heap keeps up to TRIM_THRESHOLD of
 # freed memory, more than one update's tensors; then an update faults no page in.
 M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # mallopt's parameter numbers (malloc.h)
