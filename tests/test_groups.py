@@ -206,7 +206,7 @@ def test_without_ray_the_engine_says_how_to_install_it(monkeypatch, tmp_path):
 
 
 FREED_MEMORY_CHILD = """
-import hashlib, json, resource, sys
+import hashlib, json, resource, statistics, sys
 import numpy as np, torch
 sys.path.insert(0, sys.argv[2])
 import cluster, sac
@@ -222,11 +222,14 @@ buffer = sac.ReplayBuffer.from_batches(batches)
 agent = sac.SAC(k, obs, act, -np.ones(act), np.ones(act), sac.SACConfig(hidden=128, batch_size=256))
 for _ in range(5):  # the heap grows to its peak
     agent.update(buffer.sample(256))
-before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+windows = []  # faults per update over pairs of updates: the kept heap still grows now and then
 for _ in range(8):
-    agent.update(buffer.sample(256))
-faults = (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / 8
-print(json.dumps({"faults": faults, "sha256": hashlib.sha256(sac.agent_bytes(agent)).hexdigest()}))
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(2):
+        agent.update(buffer.sample(256))
+    windows.append((resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / 2)
+print(json.dumps({"faults": statistics.median(windows), "windows": windows,
+                  "sha256": hashlib.sha256(sac.agent_bytes(agent)).hexdigest()}))
 """
 
 
