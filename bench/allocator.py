@@ -60,12 +60,9 @@ def faults() -> int:
 
 
 def one_update(name: str, calls: int = 30) -> dict:
-    if name.startswith("distill"):
-        return distill_update()
+    """ms and faults per SAC or BCQ update (``sac_k29``, ``bcq_k1``, ...) after 5 of warm-up."""
     kind, k = name.split("_k")
-    make = update_variants.sac_step if kind == "sac" else update_variants.bcq_step
-    step = make(int(k), "cpu")
-    step = step[2] if isinstance(step, tuple) else step
+    step = update_variants.sac_step(int(k), "cpu")[2] if kind == "sac" else update_variants.bcq_step(int(k), "cpu")
     for _ in range(5):
         step()
     before, start = faults(), time.perf_counter()
@@ -108,6 +105,8 @@ def child(args) -> None:
     choose_side(args.side)
     if args.what == "end_to_end":
         result = end_to_end(args.side, args.mdps, args.steps, args.updates, args.distill_updates)
+    elif args.what == "distill_k29":
+        result = distill_update()
     else:
         result = one_update(args.what)
     print("RESULT " + json.dumps(result))
