@@ -344,6 +344,19 @@ def versions() -> dict[str, str]:
             "gymnasium": gym.__version__, "mujoco": mujoco.__version__, "numpy": np.__version__}
 
 
+def machine(device: str) -> str:
+    """The processor a phase ran on, for phases.json: a run resumed in another session may finish on
+    another kind of CPU, and its phases' wall times are only comparable on the same one."""
+    if device.startswith("cuda"):
+        return torch.cuda.get_device_name(device)
+    try:
+        with open("/proc/cpuinfo") as f:
+            model = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        model = platform.processor() or platform.machine()
+    return f"{model}, {os.cpu_count()} logical CPUs"
+
+
 def bf16_matrix_units(device: str) -> bool:
     """CUDA, or a CPU whose flags list bfloat16 matrix or dot-product units (AMX, AVX-512 BF16):
     where bf16 autocast pays (on other CPUs it is emulated and slower)."""
@@ -739,6 +752,7 @@ class Run:
     def mark_done(self, phase: str, wall_s: float, **extra) -> None:
         done = self.done()
         done[phase] = {"wall_s": round(wall_s, 2), "device": self.config["device"],
+                       "machine": machine(self.config["device"]),
                        "finished": datetime.now().isoformat(timespec="seconds"), **extra}
         self.write("phases.json", done)
 

@@ -22,7 +22,6 @@ import argparse
 import datetime
 import hashlib
 import json
-import platform
 import resource
 import shutil
 import statistics
@@ -151,9 +150,8 @@ def main() -> None:
     for name, sides in summary.items():
         plain, kept = sides["default"]["ms_median"], sides["kept"]["ms_median"]
         print(f"{name:12s} default {plain:7.1f} ms  kept {kept:7.1f} ms  ({plain / kept:.2f}x)")
-    result = {"date": datetime.datetime.now().isoformat(timespec="seconds"), "machine": platform.processor() or
-              platform.machine(), "cpu_threads": torch.get_num_threads(), "torch": torch.__version__,
-              "per_update": summary}
+    result = {"date": datetime.datetime.now().isoformat(timespec="seconds"), "machine": pipeline.machine("cpu"),
+              "cpu_threads": torch.get_num_threads(), "torch": torch.__version__, "per_update": summary}
     if not args.skip_end_to_end:
         runs = {side: in_child(side, "end_to_end", args) for side in SIDES}
         result["end_to_end"] = {"settings": {k: getattr(args, k) for k in ("mdps", "steps", "updates",

@@ -27,7 +27,6 @@ import argparse
 import datetime
 import importlib.util
 import json
-import platform
 import subprocess
 import sys
 import tempfile
@@ -190,7 +189,7 @@ def main() -> None:
     parser.add_argument("--out", default=None, help="JSON file for the figures")
     args = parser.parse_args()
     result = {"date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="minutes"),
-              "machine": platform.processor() or platform.machine(), "threads": torch.get_num_threads(),
+              "machine": pipeline.machine("cpu"), "threads": torch.get_num_threads(),
               "torch": torch.__version__, "baseline": args.baseline, "families": {}}
     baseline = None if args.profile_only else baseline_module(args.baseline)
     for family in args.families:

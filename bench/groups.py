@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import shutil
 import sys
 import time
@@ -83,7 +82,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "groups_cpu.json")
     args = parser.parse_args()
     threads = torch.get_num_threads()
-    result = {"machine": f"{platform.processor() or platform.machine()}, {threads} threads",
+    result = {"machine": f"{pipeline.machine('cpu')}, {threads} threads",
               "date": datetime.now().isoformat(timespec="seconds"), "command": " ".join(sys.argv),
               "family": args.family, "mdps": args.mdps, "steps": args.steps, "updates": args.updates}
     one = prepared(args, 1)  # before Ray starts: its daemons take some CPU

@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
-import platform
 import sys
 import time
 from collections import defaultdict
@@ -126,7 +125,7 @@ def main() -> None:
 
     updates_per_run = int((sac_config.total_steps - sac_config.learning_starts) * sac_config.update_ratio)
     result = {
-        "date": datetime.date.today().isoformat(), "machine": platform.processor() or platform.machine(),
+        "date": datetime.date.today().isoformat(), "machine": pipeline.machine("cpu"),
         "threads": torch.get_num_threads(), "torch": torch.__version__, "k": K,
         "sac": {"hidden": sac_config.hidden, "batch": sac_config.batch_size,
                 "update_s": wall_per_call(sac_step, args.calls), "split": split(sac_step, args.calls // 2)},

@@ -19,7 +19,6 @@ import argparse
 import datetime
 import json
 import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -28,6 +27,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import pipeline  # noqa: E402
 import sac  # noqa: E402
 
 OBS_DIM, ACT_DIM, BATCH, BUFFER_SIZE = 17, 6, 256, 10_000
@@ -104,15 +104,6 @@ def bench_cell(device: str, hidden: int, k: int, min_time: float, warmup: int, p
             "batched_gflops": batched * flops / 1e9}
 
 
-def machine() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            model = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        model = platform.processor() or platform.machine()
-    return f"{model}, {os.cpu_count()} logical CPUs"
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -124,7 +115,7 @@ def main() -> None:
     min_time, warmup = (0.3, 2) if args.quick else (3.0, 5)
 
     info = {"date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-            "torch": torch.__version__, "threads": torch.get_num_threads(), "machine": machine(),
+            "torch": torch.__version__, "threads": torch.get_num_threads(), "machine": pipeline.machine("cpu"),
             "device_name": torch.cuda.get_device_name() if args.device.startswith("cuda") else "cpu",
             "batch": BATCH, "obs_dim": OBS_DIM, "act_dim": ACT_DIM, "min_time_s": min_time,
             "loadavg_1min_start": os.getloadavg()[0]}  # another busy process spoils CPU timings

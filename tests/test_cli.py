@@ -1,5 +1,6 @@
 import ast
 import json
+import os
 from types import SimpleNamespace
 
 import numpy as np
@@ -41,7 +42,8 @@ def test_collect_writes_a_complete_run_folder(point_run):
         assert meta["env_id"] == "bmrl/PointGoal-v0"
         curve = np.loadtxt(point_run / "curves" / f"task_{k:02d}.csv", delimiter=",", skiprows=1)
         np.testing.assert_array_equal(curve[:, 0], [300, 600])
-    assert "collect" in json.loads((point_run / "phases.json").read_text())
+    collect = json.loads((point_run / "phases.json").read_text())["collect"]
+    assert collect["device"] == "cpu" and collect["machine"].endswith(f", {os.cpu_count()} logical CPUs")
     assert not list(point_run.rglob("*.tmp"))
 
 
