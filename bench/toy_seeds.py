@@ -42,15 +42,17 @@ def main() -> None:
             subprocess.run(["bmrl", "evaluate", str(run), "--oracle"], check=True, stdout=subprocess.DEVNULL)
         rows = report.score_rows(run)
         walls = json.loads((run / "phases.json").read_text())
-        per_seed.append({"seed": seed, "rows": rows, "wall_s": {k: v["wall_s"] for k, v in walls.items()}})
+        per_seed.append({"seed": seed, "rows": rows, "wall_s": {k: v["wall_s"] for k, v in walls.items()},
+                         "machine": walls["collect"].get("machine", platform.processor() or platform.machine())})
 
     tasks = sorted({r["task"] for r in per_seed[0]["rows"]})
-    print(f"point, preset {args.preset}, seeds {args.seeds}, {platform.processor() or platform.machine()}, "
+    machines = ", ".join(sorted({s["machine"] for s in per_seed}))  # phases.json's, where a phase ran
+    print(f"point, preset {args.preset}, seeds {args.seeds}, {machines}, "
           f"{datetime.now():%Y-%m-%d}")
     print("| task | tiMe return | tiMe normalized | Batch SAC return | Batch SAC normalized | teacher return "
           "| oracle return | random return | Batch SAC value estimate at s0 | Batch SAC discounted return |")
     print("|---|---|---|---|---|---|---|---|---|---|")
-    summary = {"preset": args.preset, "seeds": args.seeds, "tasks": {}}
+    summary = {"preset": args.preset, "seeds": args.seeds, "machine": machines, "tasks": {}}
 
     def stat(method, task, key):
         values = [r[key] for s in per_seed for r in s["rows"]
