@@ -346,7 +346,8 @@ def versions() -> dict[str, str]:
 
 def machine(device: str) -> str:
     """The processor a phase ran on, for phases.json: a run resumed in another session may finish on
-    another kind of CPU, and its phases' wall times are only comparable on the same one."""
+    another kind of CPU, and its phases' wall times are only comparable on the same one. With
+    ``--engine ray`` it is the driver's; the groups ran wherever Ray placed them."""
     if device.startswith("cuda"):
         return torch.cuda.get_device_name(device)
     try:
