@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import subprocess
 import sys
 from datetime import datetime
@@ -43,7 +42,7 @@ def main() -> None:
         rows = report.score_rows(run)
         walls = json.loads((run / "phases.json").read_text())
         per_seed.append({"seed": seed, "rows": rows, "wall_s": {k: v["wall_s"] for k, v in walls.items()},
-                         "machine": walls["collect"].get("machine", platform.processor() or platform.machine())})
+                         "machine": walls["collect"].get("machine", "machine not recorded")})
 
     tasks = sorted({r["task"] for r in per_seed[0]["rows"]})
     machines = ", ".join(sorted({s["machine"] for s in per_seed}))  # phases.json's, where a phase ran
