@@ -100,8 +100,9 @@ TOY_DISTILL = dict(lr=1e-3, cosine_decay=True, batch_per_task=128, empty_context
 # The paper's G_S is 7x750. Distill takes about 12 minutes instead of 10. Its SAC and BCQ updates
 # run in bf16 where the hardware has bf16 matrix units (``--precision auto``): fp32 does not fit the
 # 90 minutes (on an AVX2-only AMD EPYC, fp32, seed 0 from nothing: 144 min, collect 47 and extract 54
-# of them; BENCHMARKS.md "from nothing on the AMD EPYC"). The oracle always gets the collect phase's
-# budget.
+# of them; seed 1 with freed memory kept, 109 min. Half the teachers' updates keep 0.91 of their return,
+# half the distillation's 0.88 instead of 0.96 given the MDP, so neither cut is taken; BENCHMARKS.md
+# "Can a smaller budget fit 90 minutes"). The oracle always gets the collect phase's budget.
 # Phase 1 and the distillation read only the later half of each buffer (``recent_fraction`` 0.5):
 # the collecting SAC learns to run after 30-40k of its 60k steps, and BCQ on the whole buffer stands
 # at targets where the SAC ran. On seed 1's buffers (train tasks, diagnose seed) the teachers' return

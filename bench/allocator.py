@@ -23,7 +23,6 @@ import datetime
 import hashlib
 import json
 import resource
-import shutil
 import statistics
 import subprocess
 import sys
@@ -37,6 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 import distill_throughput  # noqa: E402
+import short_run  # noqa: E402
 import update_variants  # noqa: E402
 
 import cluster  # noqa: E402
@@ -82,15 +82,8 @@ def distill_update(updates: int = 400, every: int = 100) -> dict:
 
 
 def end_to_end(side: str, mdps: int, steps: int, updates: int, distill_updates: int) -> dict:
-    out = ROOT / "runs" / f"bench-allocator-{side}"
-    shutil.rmtree(out, ignore_errors=True)
-    run = pipeline.Run.prepare("halfcheetah", mdps, "default", 0, "cpu", out)
-    phases = run.config["phases"]
-    phases["collect"].update(total_steps=steps, learning_starts=min(2000, steps // 2), eval_every=steps)
-    phases["extract"]["teacher"]["bcq"]["updates"] = updates
-    phases["extract"]["batch_sac"]["updates"] = updates
-    phases["distill"]["updates"] = distill_updates
-    run.write("config.json", run.config)
+    run = short_run.prepare("halfcheetah", mdps, f"bench-allocator-{side}", steps, updates, 2000, distill_updates)
+    out = run.path
     progress = pipeline.PrintProgress(lambda line: None)
     for phase in (pipeline.collect, pipeline.extract, pipeline.distill):
         phase(run, progress)

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import sys
 import time
 from datetime import datetime
@@ -30,6 +29,9 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+import short_run  # noqa: E402
 
 import cluster  # noqa: E402
 import pipeline  # noqa: E402
@@ -51,17 +53,8 @@ def ray_start_up() -> dict:
 
 
 def prepared(args, groups: int, name: str = "") -> pipeline.Run:
-    out = ROOT / "runs" / f"bench-groups-{args.family}-g{groups}{name}"
-    shutil.rmtree(out, ignore_errors=True)
-    run = pipeline.Run.prepare(args.family, args.mdps, "default", 0, "cpu", out, groups=groups)
-    phases = run.config["phases"]
-    phases["collect"].update(total_steps=args.steps, learning_starts=min(1000, args.steps // 2),
-                             eval_every=args.steps)
-    teacher = phases["extract"]["teacher"]
-    (teacher["bcq"] if teacher["kind"] == "bcq" else teacher)["updates"] = args.updates
-    phases["extract"]["batch_sac"]["updates"] = args.updates
-    run.write("config.json", run.config)
-    return run
+    return short_run.prepare(args.family, args.mdps, f"bench-groups-{args.family}-g{groups}{name}", args.steps,
+                             args.updates, 1000, groups=groups)
 
 
 def timed(run: pipeline.Run) -> dict:
