@@ -18,13 +18,13 @@ import argparse
 import datetime
 import json
 import shutil
-import struct
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
+from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -35,11 +35,11 @@ import tiMe  # noqa: E402
 CHECKPOINT = "checkpoints/extract-teachers.safetensors"
 
 
-def checkpoint_update(path: Path) -> int:
-    """The update a training checkpoint was taken after, read from its safetensors header alone."""
-    with open(path, "rb") as f:
-        header = json.loads(f.read(struct.unpack("<Q", f.read(8))[0]))
-    return json.loads(header["__metadata__"]["state"])["update"]
+def checkpoint_info(path: Path) -> dict:
+    """The JSON state of a training checkpoint as ``pipeline.Checkpoints`` writes it (its update
+    count among it), read from the file's header alone."""
+    with safe_open(str(path), framework="pt") as f:
+        return json.loads(f.metadata()["state"])
 
 
 def watch(run: Path, out: Path) -> None:
@@ -48,8 +48,8 @@ def watch(run: Path, out: Path) -> None:
     seen: set[int] = set()
     while "extract" not in json.loads((run / "phases.json").read_text()):
         try:
-            update = checkpoint_update(run / CHECKPOINT)
-        except (OSError, ValueError, KeyError, struct.error):  # not there yet, or being replaced
+            update = checkpoint_info(run / CHECKPOINT)["update"]
+        except (OSError, SafetensorError):  # not written yet
             update = None
         if update is not None and update not in seen:
             tmp = out / f"teachers-{update:06d}.tmp"
@@ -60,15 +60,15 @@ def watch(run: Path, out: Path) -> None:
         time.sleep(20)
 
 
-def checkpoint_teachers(run: pipeline.Run, path: Path) -> tiMe.Teachers:
-    """The teachers held by a training checkpoint of the run's extract phase."""
+def checkpoint_teachers(run: pipeline.Run, path: Path) -> tuple[int, tiMe.Teachers]:
+    """The teachers held by a training checkpoint of the run's extract phase, and their update count.
+    (Restoring also sets torch's random state; every rollout below seeds its own.)"""
     obs_dim, act_dim, max_action = run.spaces()
     config = bcq.BCQConfig(**run.config["phases"]["extract"]["teacher"]["bcq"])
     agent = bcq.BCQ(run.config["mdps"], obs_dim, act_dim, max_action, config)
-    state = load_file(str(path))
-    agent.load_state_dict({key[len("agent."):]: t for key, t in state.items() if key.startswith("agent.")})
+    update = bcq.restore_training_state({"agent": agent}, (load_file(str(path)), checkpoint_info(path)))
     agent.requires_grad_(False)
-    return tiMe.Teachers(agent)
+    return update, tiMe.Teachers(agent)
 
 
 def main() -> None:
@@ -96,7 +96,7 @@ def main() -> None:
                 "rollout_s": time.perf_counter() - start}
 
     random = rollout(pipeline.random_policy(np.random.default_rng(seed), max_action, act_dim))
-    teachers = {checkpoint_update(path): checkpoint_teachers(run, path) for path in args.checkpoints}
+    teachers = dict(checkpoint_teachers(run, path) for path in args.checkpoints)
     teachers[config["phases"]["extract"]["teacher"]["bcq"]["updates"]] = run.teachers()
     scored = {update: rollout(tiMe.MemorylessPolicy(lambda o, t=t: t.act(o, rows)))
               for update, t in sorted(teachers.items())}
