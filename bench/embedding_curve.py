@@ -1,0 +1,102 @@
+"""Does tiMe act better as tested when its embedding is moved onto the curve of buffer embeddings?
+
+On halfcheetah-29 seed 1 (AMD EPYC) tiMe given its MDP's buffer embedding keeps 0.96 of its teachers
+and as tested 0.85. ``bench/identification.py`` put the loss at the episode's first 10-30 steps,
+whose embeddings (of 1-30 of tiMe's own transitions) each name a nearby MDP but lie 0.6-0.7
+neighbour distances off the curve through the train MDPs' buffer embeddings, where the heads were
+fitted; a neighbour's buffer embedding itself costs nothing. If lying off the curve is what loses,
+acting on the nearest point of that curve should win the start back.
+
+The curve is the polyline through the train MDPs' buffer embeddings (mean over 512 buffer contexts,
+as the diagnosis's), in the order of their task. Rows, on the run's train tasks (2 episodes each, the
+diagnose phase's seed or ``--seeds``):
+
+- tiMe as tested (the zero embedding at the first step, then its own transitions);
+- the same, each embedding moved onto the curve through every train MDP's buffer embedding;
+- the same, onto the curve with the task's own MDP left out (its neighbours joined directly), so
+  that the right answer is not on the curve, as for a task no MDP was trained on.
+
+The last row is the fair one: on a train task the full curve holds the exact answer. ``vs teacher`` is
+normalised per task against the teacher and random rows of the run's eval/diagnosis.json, then the
+mean. Only train tasks: nothing here looks at a test task. Reads the run folders, writes nothing.
+
+    python bench/embedding_curve.py RUN... [--model FILE] [--seeds S...] [--episodes 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import envs  # noqa: E402, F401  (registers the bmrl/ envs)
+import pipeline  # noqa: E402
+import tiMe  # noqa: E402
+
+
+def onto_curve(embedding: torch.Tensor, curve: torch.Tensor) -> torch.Tensor:
+    """The nearest point to each embedding [N, E] on the polyline through ``curve`` ([K, E], or one
+    polyline per embedding [N, K, E]), K >= 2."""
+    start = curve[..., :-1, :]
+    step = curve[..., 1:, :] - start
+    offset = embedding[:, None] - start
+    along = ((offset * step).sum(-1) / (step * step).sum(-1).clamp(min=1e-12)).clamp(0, 1)
+    points = start + along[..., None] * step
+    nearest = (embedding[:, None] - points).norm(dim=-1).argmin(1)
+    return points[torch.arange(len(embedding)), nearest]
+
+
+class OnCurveAgent(tiMe.ZeroShotAgent):
+    """tiMe as tested, each informed env's embedding moved onto ``curve`` (the zero embedding of an
+    episode's first step is left as it is)."""
+
+    def __init__(self, model: tiMe.TiMe, n_envs: int, seed: int, curve: torch.Tensor):
+        super().__init__(model, n_envs, seed)
+        self.curve = curve
+
+    def embedding(self) -> torch.Tensor:
+        inferred = super().embedding()
+        return torch.where(self.informed()[:, None], onto_curve(inferred, self.curve), inferred)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("runs", type=Path, nargs="+")
+    parser.add_argument("--model", type=Path, default=None, help="a tiMe model file (default: each run's)")
+    parser.add_argument("--seeds", type=int, nargs="+", default=None,
+                        help="rollout seeds (default: the diagnose phase's)")
+    parser.add_argument("--episodes", type=int, default=2)
+    args = parser.parse_args()
+    for path in args.runs:
+        run = pipeline.Run.open(path, "cpu")
+        model = tiMe.load_model(args.model) if args.model else run.model()
+        config = run.config
+        train, _ = tiMe.split_holdout(run.teacher_batches(), model.config.holdout_fraction, run.seed("distill"))
+        order = np.argsort(config["train_tasks"])
+        own = tiMe.buffer_embeddings(model, train, seed=run.seed("diagnose"))
+        curve = own[order]
+        k = len(own)
+        # env i is train task i; its curve without its own MDP
+        left_out = torch.stack([curve[order != i] for i in range(k)])
+        rows = {row["policy"]: np.asarray(row["returns"])
+                for row in json.loads((path / "eval" / "diagnosis.json").read_text())["rows"]}
+        teacher, random = rows["teacher"], rows["random"]
+        halfway, gap = (teacher + random) / 2, np.where(teacher - random > 1e-9, teacher - random, np.nan)
+        env_kwargs = [{config["parameter"]: t} for t in config["train_tasks"]]
+        curves = {"as tested": None, "onto the curve": curve, "onto the curve, own MDP left out": left_out}
+        for seed in args.seeds or [run.seed("diagnose")]:
+            for label, on in curves.items():
+                agent = tiMe.ZeroShotAgent(model, k, seed) if on is None else OnCurveAgent(model, k, seed, on)
+                returns = tiMe.run_episodes(agent, config["env_id"], env_kwargs, args.episodes, seed)["returns"].mean(1)
+                print(f"{args.model or path} seed {seed} {label:<33} train return {returns.mean():8.1f}  "
+                      f"vs teacher {np.nanmean((returns - random) / gap):5.2f}  "
+                      f"below halfway {int((returns < halfway).sum())}/{k}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
