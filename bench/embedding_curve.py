@@ -16,11 +16,19 @@ diagnose phase's seed or ``--seeds``):
 - the same, onto the curve with the task's own MDP left out (its neighbours joined directly), so
   that the right answer is not on the curve, as for a task no MDP was trained on.
 
-The last row is the fair one: on a train task the full curve holds the exact answer. ``vs teacher`` is
+The last row is the fair one: on a train task the full curve holds the exact answer. With
+``--moving``, two other rows instead ask whether an embedding that moves along the curve costs by
+moving:
+
+- tiMe on its own MDP's buffer embedding all episode (the diagnosis's "tiMe, buffer embedding");
+- tiMe on its own MDP's or a neighbour's buffer embedding, drawn anew at every step (own with
+  probability 1/2, else the one above or below; a neighbour's embedding fixed all episode costs
+  nothing, so what this row loses is the moving).
+ ``vs teacher`` is
 normalised per task against the teacher and random rows of the run's eval/diagnosis.json, then the
 mean. Only train tasks: nothing here looks at a test task. Reads the run folders, writes nothing.
 
-    python bench/embedding_curve.py RUN... [--model FILE] [--seeds S...] [--episodes 2]
+    python bench/embedding_curve.py RUN... [--model FILE] [--seeds S...] [--episodes 2] [--moving]
 """
 
 from __future__ import annotations
@@ -64,6 +72,37 @@ class OnCurveAgent(tiMe.ZeroShotAgent):
         return torch.where(self.informed()[:, None], onto_curve(inferred, self.curve), inferred)
 
 
+class MovingAgent(tiMe.ZeroShotAgent):
+    """tiMe on a buffer embedding drawn anew at every step for env i (train MDP ``position[i]`` on the
+    curve): its own with probability 1 - ``move``, else a neighbour's on the curve, either side
+    where it has two."""
+
+    def __init__(self, model: tiMe.TiMe, n_envs: int, seed: int, curve: torch.Tensor, position: np.ndarray,
+                 move: float):
+        super().__init__(model, n_envs, seed)
+        self.curve, self.position, self.move = curve, torch.as_tensor(position), move
+        self.draws = torch.Generator().manual_seed(seed)
+
+    def embedding(self) -> torch.Tensor:
+        moves = torch.rand(self.n, generator=self.draws) < self.move
+        side = torch.where(torch.rand(self.n, generator=self.draws) < 0.5, -1, 1)
+        at = self.position + moves * side
+        at = torch.where((at < 0) | (at >= len(self.curve)), self.position - moves * side, at)
+        return self.curve[at]
+
+
+def ways_to_act(model: tiMe.TiMe, curve: torch.Tensor, left_out: torch.Tensor, position: np.ndarray,
+                moving: bool) -> dict:
+    """Each row's agent for a rollout seed; ``position[i]`` is where train task i lies on ``curve``."""
+    k = len(curve)
+    if moving:
+        return {"its own buffer embedding": lambda seed: MovingAgent(model, k, seed, curve, position, 0.0),
+                "own or a neighbour's, each step": lambda seed: MovingAgent(model, k, seed, curve, position, 0.5)}
+    return {"as tested": lambda seed: tiMe.ZeroShotAgent(model, k, seed),
+            "onto the curve": lambda seed: OnCurveAgent(model, k, seed, curve),
+            "onto the curve, own MDP left out": lambda seed: OnCurveAgent(model, k, seed, left_out)}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("runs", type=Path, nargs="+")
@@ -71,6 +110,8 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=None,
                         help="rollout seeds (default: the diagnose phase's)")
     parser.add_argument("--episodes", type=int, default=2)
+    parser.add_argument("--moving", action="store_true",
+                        help="instead, tiMe on its own buffer embedding, fixed and moving to a neighbour's")
     args = parser.parse_args()
     for path in args.runs:
         run = pipeline.Run.open(path, "cpu")
@@ -88,10 +129,10 @@ def main() -> None:
         teacher, random = rows["teacher"], rows["random"]
         halfway, gap = (teacher + random) / 2, np.where(teacher - random > 1e-9, teacher - random, np.nan)
         env_kwargs = [{config["parameter"]: t} for t in config["train_tasks"]]
-        curves = {"as tested": None, "onto the curve": curve, "onto the curve, own MDP left out": left_out}
+        ways = ways_to_act(model, curve, left_out, np.argsort(order), args.moving)
         for seed in args.seeds or [run.seed("diagnose")]:
-            for label, on in curves.items():
-                agent = tiMe.ZeroShotAgent(model, k, seed) if on is None else OnCurveAgent(model, k, seed, on)
+            for label, agent_at in ways.items():
+                agent = agent_at(seed)
                 returns = tiMe.run_episodes(agent, config["env_id"], env_kwargs, args.episodes, seed)["returns"].mean(1)
                 print(f"{args.model or path} seed {seed} {label:<33} train return {returns.mean():8.1f}  "
                       f"vs teacher {np.nanmean((returns - random) / gap):5.2f}  "

@@ -9,7 +9,14 @@ saved model acts each way on a run's train tasks (2 episodes each, the diagnose 
 task against the teacher and random rows of the run's eval/diagnosis.json, then the mean. Only train
 tasks: nothing here looks at a test task. Reads the run folders, writes nothing.
 
+With ``--held``, one more row acts on the whole episode but holds each embedding until the episode's
+transitions have doubled (renewed after 1, 2, 4, 8, ... of them). On halfcheetah-29 a fixed
+neighbour's embedding costs tiMe nothing, but one that moves to a neighbour's and back at every step
+costs it (``bench/embedding_curve.py --moving``), so fewer, better-founded moves may keep more of
+the episode's start.
+
     python bench/test_context.py RUN... [--model FILE] [--seeds S...] [--sizes N...] [--episodes 2] [--no-recent]
+        [--held]
 """
 
 from __future__ import annotations
@@ -21,11 +28,27 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import envs  # noqa: E402, F401  (registers the bmrl/ envs)
 import pipeline  # noqa: E402
 import tiMe  # noqa: E402
+
+
+class HeldAgent(tiMe.ZeroShotAgent):
+    """tiMe on the whole episode so far, each env's embedding renewed only when its episode's
+    transitions number a power of two, and held in between."""
+
+    def __init__(self, model: tiMe.TiMe, n_envs: int, seed: int):
+        super().__init__(model, n_envs, seed)
+        self.held = torch.zeros(n_envs, model.config.embedding_dim)
+
+    def embedding(self) -> torch.Tensor:
+        seen = self.seen[:, 0].long()
+        renew = (seen & (seen - 1)) == 0  # 0 (the zero embedding), 1, 2, 4, ...
+        self.held = torch.where(renew[:, None], super().embedding(), self.held)
+        return self.held
 
 
 def main() -> None:
@@ -41,6 +64,8 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=2)
     parser.add_argument("--no-recent", action="store_true",
                         help="act on the whole episode only, not also on the model's own context size")
+    parser.add_argument("--held", action="store_true",
+                        help="also on the whole episode, each embedding held until the transitions double")
     args = parser.parse_args()
     for path in args.runs:
         run = pipeline.Run.open(path, "cpu")
@@ -53,11 +78,12 @@ def main() -> None:
         env_kwargs = [{config["parameter"]: t} for t in config["train_tasks"]]
         for seed in args.seeds or [run.seed("diagnose")]:
             contexts = [*([] if args.no_recent else [("recent", 0)]), *(("recent", n) for n in args.sizes),
-                        ("episode", 0)]
+                        ("episode", 0), *([("held", 0)] if args.held else [])]
             for context, size in contexts:
-                model.config = replace(model.config, test_context=context, test_context_size=size)
+                model.config = replace(model.config, test_context="episode" if context == "held" else context,
+                                       test_context_size=size)
                 name = f"last {model.config.recent_context_size}" if context == "recent" else context
-                agent = tiMe.ZeroShotAgent(model, len(env_kwargs), seed)
+                agent = (HeldAgent if context == "held" else tiMe.ZeroShotAgent)(model, len(env_kwargs), seed)
                 returns = tiMe.run_episodes(agent, config["env_id"], env_kwargs, args.episodes, seed)["returns"].mean(1)
                 vs_teacher = np.nanmean((returns - random) / gap)
                 print(f"{args.model or path} seed {seed} context {name:<8} train return {returns.mean():8.1f}  "
