@@ -21,11 +21,15 @@ the heads are sensitive to a small error in it. Three measures on a run's train 
    MDP's own teacher) or whether tiMe's own first actions lose it (the teacher for T steps, then
    tiMe as tested, its context holding the teacher's transitions).
 
+With ``--per-task``, measure 1 is also printed task by task, beside what tiMe as tested and on its
+buffer embedding earn there in the run's diagnosis: whether the tasks whose early readings are
+furthest off are the ones that lose.
+
 ``vs teacher`` is normalised per task against the teacher and random rows of the run's
 eval/diagnosis.json, then the mean, at the diagnose phase's seed. Only train tasks. Reads the run
 folders, writes nothing.
 
-    python bench/identification.py RUN... [--model FILE] [--episodes 2] [--handover 10 30]
+    python bench/identification.py RUN... [--model FILE] [--episodes 2] [--handover 10 30] [--per-task]
 """
 
 from __future__ import annotations
@@ -105,6 +109,8 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=2)
     parser.add_argument("--handover", type=int, nargs="*", default=[10, 30],
                         help="also act as tested for this many steps, then on the MDP's buffer embedding")
+    parser.add_argument("--per-task", action="store_true",
+                        help="also each task's readings beside its diagnosis rows")
     args = parser.parse_args()
     for path in args.runs:
         run = pipeline.Run.open(path, "cpu")
@@ -126,6 +132,7 @@ def main() -> None:
         print(f"{name}: tiMe as tested, train return {returns.mean():.1f}, "
               f"vs teacher {np.nanmean((returns - random) / gap):.2f}", flush=True)
         spacing = (own[1:] - own[:-1]).norm(dim=1).mean()
+        readings = {}
         for step, embedding in recording.recorded.items():
             reached = ~torch.isnan(embedding[:, 0])
             if not reached.any():  # every first episode ended before this step
@@ -133,9 +140,17 @@ def main() -> None:
             distances = torch.cdist(embedding[reached], own)
             nearest, read = distances.min(1)
             error = np.abs(read.numpy() - np.arange(k)[reached.numpy()])
+            readings[step] = np.full(k, np.nan)
+            readings[step][reached.numpy()] = error
             print(f"   step {step:4d}: read {error.mean():5.2f} spacings off (at most {error.max()}), "
                   f"exact on {np.mean(error == 0):.2f}, {(nearest / spacing).mean():5.2f} neighbour "
                   f"distances from the nearest buffer embedding ({int(reached.sum())} tasks)")
+        if args.per_task:
+            print("   task  as tested  buffer embedding  spacings off at step " + " / ".join(map(str, readings)))
+            tested, given = ((rows[policy] - random) / gap for policy in ("tiMe as tested", "tiMe, buffer embedding"))
+            for i, task in enumerate(config["train_tasks"]):
+                print(f"   {task:5.3f}  {tested[i]:9.2f}  {given[i]:16.2f}  "
+                      + " / ".join(f"{readings[step][i]:.0f}" for step in readings))
 
         neighbour = [i + 1 if i + 1 < k else i - 1 for i in range(k)]
         handovers = {"its own buffer embedding": (own, 0, "tested", "given"),
