@@ -24,9 +24,10 @@ moving:
 - tiMe on its own MDP's or a neighbour's buffer embedding, drawn anew at every step (own with
   probability 1/2, else the one above or below; a neighbour's embedding fixed all episode costs
   nothing, so what this row loses is the moving).
- ``vs teacher`` is
-normalised per task against the teacher and random rows of the run's eval/diagnosis.json, then the
-mean. Only train tasks: nothing here looks at a test task. Reads the run folders, writes nothing.
+
+``vs teacher`` is normalised per task against the teacher and random rows of the run's
+eval/diagnosis.json, then the mean. Only train tasks: nothing here looks at a test task. Reads the
+run folders, writes nothing.
 
     python bench/embedding_curve.py RUN... [--model FILE] [--seeds S...] [--episodes 2] [--moving]
 """
