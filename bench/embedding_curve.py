@@ -35,17 +35,13 @@ run folders, writes nothing.
 from __future__ import annotations
 
 import argparse
-import json
-import sys
 from pathlib import Path
 
 import numpy as np
 import torch
+from diagnosed import open_diagnosed  # first: it puts the repo root on sys.path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import envs  # noqa: E402, F401  (registers the bmrl/ envs)
-import pipeline  # noqa: E402
-import tiMe  # noqa: E402
+import tiMe
 
 
 def onto_curve(embedding: torch.Tensor, curve: torch.Tensor) -> torch.Tensor:
@@ -115,9 +111,8 @@ def main() -> None:
                         help="instead, tiMe on its own buffer embedding, fixed and moving to a neighbour's")
     args = parser.parse_args()
     for path in args.runs:
-        run = pipeline.Run.open(path, "cpu")
-        model = tiMe.load_model(args.model) if args.model else run.model()
-        config = run.config
+        diagnosed = open_diagnosed(path, args.model)
+        run, model, config = diagnosed.run, diagnosed.model, diagnosed.run.config
         train, _ = tiMe.split_holdout(run.teacher_batches(), model.config.holdout_fraction, run.seed("distill"))
         order = np.argsort(config["train_tasks"])
         own = tiMe.buffer_embeddings(model, train, seed=run.seed("diagnose"))
@@ -125,20 +120,13 @@ def main() -> None:
         k = len(own)
         # env i is train task i; its curve without its own MDP
         left_out = torch.stack([curve[order != i] for i in range(k)])
-        rows = {row["policy"]: np.asarray(row["returns"])
-                for row in json.loads((path / "eval" / "diagnosis.json").read_text())["rows"]}
-        teacher, random = rows["teacher"], rows["random"]
-        halfway, gap = (teacher + random) / 2, np.where(teacher - random > 1e-9, teacher - random, np.nan)
-        env_kwargs = [{config["parameter"]: t} for t in config["train_tasks"]]
         ways = ways_to_act(model, curve, left_out, np.argsort(order), args.moving)
         for seed in args.seeds or [run.seed("diagnose")]:
             for label, agent_at in ways.items():
                 agent = agent_at(seed)
-                returns = tiMe.run_episodes(agent, config["env_id"], env_kwargs, args.episodes, seed)["returns"].mean(1)
-                print(f"{args.model or path} seed {seed} {label:<33} train return {returns.mean():8.1f}  "
-                      f"vs teacher {np.nanmean((returns - random) / gap):5.2f}  "
-                      f"below halfway {int((returns < halfway).sum())}/{k}", flush=True)
-
+                returns = tiMe.run_episodes(agent, config["env_id"], diagnosed.env_kwargs, args.episodes,
+                                            seed)["returns"].mean(1)
+                print(f"{args.model or path} seed {seed} {label:<33} {diagnosed.score(returns)}", flush=True)
 
 if __name__ == "__main__":
     main()

@@ -35,17 +35,13 @@ folders, writes nothing.
 from __future__ import annotations
 
 import argparse
-import json
-import sys
 from pathlib import Path
 
 import numpy as np
 import torch
+from diagnosed import open_diagnosed  # first: it puts the repo root on sys.path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import envs  # noqa: E402, F401  (registers the bmrl/ envs)
-import pipeline  # noqa: E402
-import tiMe  # noqa: E402
+import tiMe
 
 STEPS = (1, 3, 10, 30, 100, 199)
 
@@ -113,24 +109,20 @@ def main() -> None:
                         help="also each task's readings beside its diagnosis rows")
     args = parser.parse_args()
     for path in args.runs:
-        run = pipeline.Run.open(path, "cpu")
-        model = tiMe.load_model(args.model) if args.model else run.model()
+        diagnosed = open_diagnosed(path, args.model)
+        run, model = diagnosed.run, diagnosed.model
         teachers = run.weights("teachers", "teachers/teachers.safetensors", tiMe.load_teachers, run.config["mdps"])
         train, _ = tiMe.split_holdout(run.teacher_batches(), model.config.holdout_fraction, run.seed("distill"))
         seed, config = run.seed("diagnose"), run.config
         own = tiMe.buffer_embeddings(model, train, seed=seed)
         k = len(own)
-        rows = {row["policy"]: np.asarray(row["returns"])
-                for row in json.loads((path / "eval" / "diagnosis.json").read_text())["rows"]}
-        teacher, random = rows["teacher"], rows["random"]
-        gap = np.where(teacher - random > 1e-9, teacher - random, np.nan)
-        env_kwargs = [{config["parameter"]: t} for t in config["train_tasks"]]
+        env_kwargs = diagnosed.env_kwargs
         name = args.model or path
 
         recording = RecordingAgent(model, k, seed)
         returns = tiMe.run_episodes(recording, config["env_id"], env_kwargs, args.episodes, seed)["returns"].mean(1)
         print(f"{name}: tiMe as tested, train return {returns.mean():.1f}, "
-              f"vs teacher {np.nanmean((returns - random) / gap):.2f}", flush=True)
+              f"vs teacher {np.nanmean(diagnosed.vs_teacher(returns)):.2f}", flush=True)
         spacing = (own[1:] - own[:-1]).norm(dim=1).mean()
         readings = {}
         for step, embedding in recording.recorded.items():
@@ -147,7 +139,8 @@ def main() -> None:
                   f"distances from the nearest buffer embedding ({int(reached.sum())} tasks)")
         if args.per_task:
             print("   task  as tested  buffer embedding  spacings off at step " + " / ".join(map(str, readings)))
-            tested, given = ((rows[policy] - random) / gap for policy in ("tiMe as tested", "tiMe, buffer embedding"))
+            tested, given = (diagnosed.vs_teacher(diagnosed.rows[policy])
+                             for policy in ("tiMe as tested", "tiMe, buffer embedding"))
             for i, task in enumerate(config["train_tasks"]):
                 print(f"   {task:5.3f}  {tested[i]:9.2f}  {given[i]:16.2f}  "
                       + " / ".join(f"{readings[step][i]:.0f}" for step in readings))
@@ -163,7 +156,7 @@ def main() -> None:
             agent = GivenAfter(model, teachers, embedding, steps, seed, first, then)
             returns = tiMe.run_episodes(agent, config["env_id"], env_kwargs, args.episodes, seed)["returns"].mean(1)
             print(f"   {label:<34} train return {returns.mean():8.1f}  "
-                  f"vs teacher {np.nanmean((returns - random) / gap):5.2f}", flush=True)
+                  f"vs teacher {np.nanmean(diagnosed.vs_teacher(returns)):5.2f}", flush=True)
 
 
 if __name__ == "__main__":

@@ -22,18 +22,13 @@ the episode's start.
 from __future__ import annotations
 
 import argparse
-import json
-import sys
 from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
 import torch
+from diagnosed import open_diagnosed  # first: it puts the repo root on sys.path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import envs  # noqa: E402, F401  (registers the bmrl/ envs)
-import pipeline  # noqa: E402
-import tiMe  # noqa: E402
+import tiMe
 
 
 class HeldAgent(tiMe.ZeroShotAgent):
@@ -68,14 +63,8 @@ def main() -> None:
                         help="also on the whole episode, each embedding held until the transitions double")
     args = parser.parse_args()
     for path in args.runs:
-        run = pipeline.Run.open(path, "cpu")
-        model = tiMe.load_model(args.model) if args.model else run.model()
-        config = run.config
-        rows = {row["policy"]: np.asarray(row["returns"])
-                for row in json.loads((path / "eval" / "diagnosis.json").read_text())["rows"]}
-        teacher, random = rows["teacher"], rows["random"]
-        halfway, gap = (teacher + random) / 2, np.where(teacher - random > 1e-9, teacher - random, np.nan)
-        env_kwargs = [{config["parameter"]: t} for t in config["train_tasks"]]
+        diagnosed = open_diagnosed(path, args.model)
+        run, model, config = diagnosed.run, diagnosed.model, diagnosed.run.config
         for seed in args.seeds or [run.seed("diagnose")]:
             contexts = [*([] if args.no_recent else [("recent", 0)]), *(("recent", n) for n in args.sizes),
                         ("episode", 0), *([("held", 0)] if args.held else [])]
@@ -83,13 +72,10 @@ def main() -> None:
                 model.config = replace(model.config, test_context="episode" if context == "held" else context,
                                        test_context_size=size)
                 name = f"last {model.config.recent_context_size}" if context == "recent" else context
-                agent = (HeldAgent if context == "held" else tiMe.ZeroShotAgent)(model, len(env_kwargs), seed)
-                returns = tiMe.run_episodes(agent, config["env_id"], env_kwargs, args.episodes, seed)["returns"].mean(1)
-                vs_teacher = np.nanmean((returns - random) / gap)
-                print(f"{args.model or path} seed {seed} context {name:<8} train return {returns.mean():8.1f}  "
-                      f"vs teacher {vs_teacher:5.2f}  below halfway {int((returns < halfway).sum())}/{len(returns)}",
-                      flush=True)
-
+                agent = (HeldAgent if context == "held" else tiMe.ZeroShotAgent)(model, len(diagnosed.env_kwargs), seed)
+                returns = tiMe.run_episodes(agent, config["env_id"], diagnosed.env_kwargs, args.episodes,
+                                            seed)["returns"].mean(1)
+                print(f"{args.model or path} seed {seed} context {name:<8} {diagnosed.score(returns)}", flush=True)
 
 if __name__ == "__main__":
     main()
