@@ -56,17 +56,28 @@ def normalized_score(value: float, random: float, reference: float) -> float | N
     return (value - random) / (reference - random)
 
 
+# A task whose teachers beat random by less than this share of their median margin over the train
+# tasks gets no score against them: there a ratio divides by noise. On halfcheetah-29 (seed 2, 5 target
+# proposals) one train task's teachers earned 3.6 more than random in the evaluation's 2 episodes,
+# against a median of 145, and tiMe's 43.9 there made the train mean 2.29 instead of 0.85.
+TEACHER_FLOOR = 0.1
+
+
 def score_rows(run: Path) -> list[dict]:
     """One row per (method, task) with its normalized score. The reference is the oracle (SAC
     from scratch on that task) where the run has one, else the task's own teacher;
     sweep tasks have neither and get no score. ``vs_teachers`` is the score against the teachers'
-    return at that task (``teacher_references``), on every task inside the train tasks' span.
+    return at that task (``teacher_references``), on every task inside the train tasks' span where
+    the teachers beat random by at least ``TEACHER_FLOOR`` of their median margin.
     Where an oracle task has no teacher of its own, a "teacher" row marked ``interpolated`` holds
     that interpolated return, scored against the oracle: the ceiling that a distillation which
     kept everything of its teachers would reach there."""
     records = load_results(run)
     by_key = {(r["method"], round(r["task"], 9)): r for r in records}
     teachers = teacher_references(records)
+    margins = [teachers[key] - by_key[("random", key)]["return_mean"] for key in teachers
+               if ("random", key) in by_key and ("teacher", key) in by_key]
+    floor = TEACHER_FLOOR * float(np.median(margins)) if margins else 0.0
     rows = []
     for record in records:
         key = round(record["task"], 9)
@@ -75,7 +86,7 @@ def score_rows(run: Path) -> list[dict]:
         score = vs_teachers = None
         if random and reference:
             score = normalized_score(record["return_mean"], random["return_mean"], reference["return_mean"])
-        if random and key in teachers:
+        if random and key in teachers and teachers[key] - random["return_mean"] >= floor:
             vs_teachers = normalized_score(record["return_mean"], random["return_mean"], teachers[key])
         rows.append({**record, "normalized": score, "reference": reference["method"] if reference else None,
                      "vs_teachers": vs_teachers})
@@ -212,7 +223,8 @@ def seed_scores(runs: list[Path], tasks: list[float]) -> dict[str, dict[float, l
 
 
 NORMALIZED = ("normalized = (R - R_random) / (R_reference - R_random); vs teachers: the reference is the "
-              "teachers' return, interpolated between neighbouring train tasks")
+              "teachers' return, interpolated between neighbouring train tasks (none where the teachers beat "
+              f"random by less than {TEACHER_FLOOR:g} of their median margin)")
 
 
 def split_mean(rows: list[dict], split: str) -> float | None:

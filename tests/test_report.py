@@ -80,6 +80,19 @@ def test_seed_scores_over_runs(tmp_path):
     assert list(scores)[0] == "tiMe"
 
 
+def test_a_task_whose_teacher_is_no_better_than_random_gets_no_score_against_it(tmp_path):
+    run = fabricated_run(tmp_path / "run")
+    records = json.loads((run / "eval" / "results.json").read_text())
+    for r in records:  # the middle train task's teacher falls over: 5 above random, the others 200
+        if r["method"] in ("teacher", "tiMe") and r["task"] == TRAIN[1]:
+            r["return_mean"] = {"teacher": -235.0, "tiMe": -40.0}[r["method"]]
+    (run / "eval" / "results.json").write_text(json.dumps(records))
+    get = {(r["method"], r["task"]): r for r in report.score_rows(run)}
+    assert get[("tiMe", TRAIN[1])]["vs_teachers"] is None  # 200 / 5 = 40 would swamp the mean
+    assert get[("tiMe", TRAIN[0])]["vs_teachers"] == pytest.approx(180 / 200)
+    assert report.split_mean([get[("tiMe", t)] for t in TRAIN], "train") == pytest.approx(0.9)
+
+
 def test_report_draws_every_figure_from_the_files_alone(tmp_path):
     run = fabricated_run(tmp_path / "run")
     paths = report.make_plots(run)
