@@ -88,8 +88,8 @@ TOY_DISTILL = dict(lr=1e-3, cosine_decay=True, batch_per_task=128, empty_context
 # 400-300 / 750; on hopper tiMe 20k updates instead of 200k (HOPPER_DISTILL below); on halfcheetah a
 # 2x128 set encoder and 3x128 Q_S instead of 7x512 and 8x512. halfcheetah's BCQ targets take the best of
 # 5 perturbed proposals at the next state instead of Fujimoto's 10: on seed 2's buffers (AMD EPYC,
-# fp32) the teachers ran 12 instead of 9 updates/s (extract 43 -> 30 min) and earned -46.6 against
-# -46.7 on the train tasks (10 episodes each), and tiMe distilled from them kept 0.96 of the old
+# fp32) the teachers ran 12 instead of 9 updates/s (extract 43 -> 30 min) and earned -47.0 against
+# -46.0 on the train tasks (10 episodes each), and tiMe distilled from them kept 0.96 of the old
 # teachers as tested over 4 rollout seeds, against 0.92 (BENCHMARKS.md "five target proposals").
 # A SAC minibatch of 128 instead of 256 made collect 1.5x faster but its data worse (the later
 # half's return -82 against -68 per 200 steps), so collect keeps 256.

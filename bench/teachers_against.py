@@ -1,7 +1,7 @@
 """Two runs' BCQ teachers on the same train tasks: is a cheaper extract phase's as good?
 
 Each run's teachers/teachers.safetensors is rolled out on the first run's train tasks (``--episodes``
-each, seed ``--seed``). Printed: each run's return per task and its mean, and the second run's
+each, env and proposal seed ``--seed``). Printed: each run's return per task and its mean, and the second run's
 teachers against the first's, (R_2 - R_random) / (R_1 - R_random) per task, then the mean, with
 R_random the random row of the first run's eval/diagnosis.json. Only train tasks; writes nothing.
 
@@ -16,6 +16,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import bcq  # noqa: E402
@@ -35,6 +36,7 @@ def main() -> None:
     returns = []
     for run in args.runs:
         agent = bcq.load_agent(run / "teachers" / "teachers.safetensors")
+        torch.manual_seed(args.seed)  # BCQ's proposals come from torch's global generator
         returns.append(np.asarray(bcq.evaluate(agent, config["env_id"], env_kwargs, args.episodes, args.seed)))
         print(f"{run}: train return {returns[-1].mean():.1f}, per task {np.round(returns[-1], 1).tolist()}", flush=True)
     rows = json.loads((args.runs[0] / "eval" / "diagnosis.json").read_text())["rows"]
