@@ -59,7 +59,7 @@ def normalized_score(value: float, random: float, reference: float) -> float | N
 # A task whose teachers beat random by less than this share of their median margin over the train
 # tasks gets no score against them: there a ratio divides by noise. On halfcheetah-29 (seed 2, 5 target
 # proposals) one train task's teachers earned 3.6 more than random in the evaluation's 2 episodes,
-# against a median of 145, and tiMe's 43.9 there made the train mean 2.29 instead of 0.85.
+# against a median of 158, and tiMe's 43.9 there made the train mean 2.29 instead of 0.80.
 TEACHER_FLOOR = 0.1
 
 
