@@ -22,15 +22,14 @@ import cluster  # noqa: E402
 
 def main() -> None:
     cluster.keep_freed_memory()
-    sac_default, bcq_default = update_variants.SAC_CONFIG, update_variants.BCQ_CONFIG
     for label, batch_size in (("SAC, minibatch 256 (default)", 256), ("SAC, minibatch 128", 128)):
-        update_variants.SAC_CONFIG = replace(sac_default, batch_size=batch_size)
-        step = update_variants.sac_step(29, "cpu")[2]
+        config = replace(update_variants.SAC_CONFIG, batch_size=batch_size)
+        step = update_variants.sac_step(29, "cpu", config=config)[2]
         print(f"{label:<36} {update_variants.per_update_ms(step, 'cpu', 40):6.1f} ms", flush=True)
     for label, candidates, batch_size in (("BCQ, 10 target proposals (default)", 10, 100),
                                           ("BCQ, 5 target proposals", 5, 100), ("BCQ, minibatch 50", 10, 50)):
-        update_variants.BCQ_CONFIG = replace(bcq_default, target_candidates=candidates, batch_size=batch_size)
-        step = update_variants.bcq_step(29, "cpu")
+        config = replace(update_variants.BCQ_CONFIG, target_candidates=candidates, batch_size=batch_size)
+        step = update_variants.bcq_step(29, "cpu", config=config)
         print(f"{label:<36} {update_variants.per_update_ms(step, 'cpu', 40):6.1f} ms", flush=True)
 
 

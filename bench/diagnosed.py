@@ -1,8 +1,8 @@
 """A finished run's tiMe beside its diagnosis, for the bench scripts that roll tiMe out on the train
 tasks and score it against the teachers there.
 
-Not a script: ``bench/test_context.py``, ``bench/embedding_curve.py`` and ``bench/identification.py``
-import it.
+Not a script: ``bench/test_context.py``, ``bench/embedding_curve.py``, ``bench/identification.py``
+and ``bench/teachers_against.py`` import it.
 """
 
 from __future__ import annotations
@@ -49,10 +49,14 @@ class Diagnosed:
                 f"below halfway {self.below_halfway(returns)}/{len(returns)}")
 
 
+def diagnosis_rows(path: Path) -> dict[str, np.ndarray]:
+    """Each policy's returns per train task in the run's eval/diagnosis.json."""
+    return {row["policy"]: np.asarray(row["returns"])
+            for row in json.loads((path / "eval" / "diagnosis.json").read_text())["rows"]}
+
+
 def open_diagnosed(path: Path, model_file: Path | None = None) -> Diagnosed:
     """The run at ``path`` on the CPU, with its own tiMe or the one in ``model_file``."""
     run = pipeline.Run.open(path, "cpu")
     model = tiMe.load_model(model_file) if model_file else run.model()
-    rows = {row["policy"]: np.asarray(row["returns"])
-            for row in json.loads((path / "eval" / "diagnosis.json").read_text())["rows"]}
-    return Diagnosed(run, model, rows)
+    return Diagnosed(run, model, diagnosis_rows(path))

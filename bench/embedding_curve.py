@@ -128,5 +128,6 @@ def main() -> None:
                                             seed)["returns"].mean(1)
                 print(f"{args.model or path} seed {seed} {label:<33} {diagnosed.score(returns)}", flush=True)
 
+
 if __name__ == "__main__":
     main()

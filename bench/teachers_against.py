@@ -12,16 +12,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 import torch
+from diagnosed import diagnosis_rows  # first: it puts the repo root on sys.path and registers the envs
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import bcq  # noqa: E402
-import cluster  # noqa: E402
-import envs  # noqa: E402, F401  (registers the bmrl/ envs)
+import bcq
+import cluster
 
 
 def main() -> None:
@@ -39,8 +37,7 @@ def main() -> None:
         torch.manual_seed(args.seed)  # BCQ's proposals come from torch's global generator
         returns.append(np.asarray(bcq.evaluate(agent, config["env_id"], env_kwargs, args.episodes, args.seed)))
         print(f"{run}: train return {returns[-1].mean():.1f}, per task {np.round(returns[-1], 1).tolist()}", flush=True)
-    rows = json.loads((args.runs[0] / "eval" / "diagnosis.json").read_text())["rows"]
-    random = np.asarray(next(row["returns"] for row in rows if row["policy"] == "random"))
+    random = diagnosis_rows(args.runs[0])["random"]
     share = (returns[1] - random) / (returns[0] - random)
     print(f"second against first, per task vs random, mean: {share.mean():.3f}")
 

@@ -64,7 +64,7 @@ def main() -> None:
     args = parser.parse_args()
     for path in args.runs:
         diagnosed = open_diagnosed(path, args.model)
-        run, model, config = diagnosed.run, diagnosed.model, diagnosed.run.config
+        run, model, config, env_kwargs = diagnosed.run, diagnosed.model, diagnosed.run.config, diagnosed.env_kwargs
         for seed in args.seeds or [run.seed("diagnose")]:
             contexts = [*([] if args.no_recent else [("recent", 0)]), *(("recent", n) for n in args.sizes),
                         ("episode", 0), *([("held", 0)] if args.held else [])]
@@ -72,10 +72,10 @@ def main() -> None:
                 model.config = replace(model.config, test_context="episode" if context == "held" else context,
                                        test_context_size=size)
                 name = f"last {model.config.recent_context_size}" if context == "recent" else context
-                agent = (HeldAgent if context == "held" else tiMe.ZeroShotAgent)(model, len(diagnosed.env_kwargs), seed)
-                returns = tiMe.run_episodes(agent, config["env_id"], diagnosed.env_kwargs, args.episodes,
-                                            seed)["returns"].mean(1)
+                agent = (HeldAgent if context == "held" else tiMe.ZeroShotAgent)(model, len(env_kwargs), seed)
+                returns = tiMe.run_episodes(agent, config["env_id"], env_kwargs, args.episodes, seed)["returns"].mean(1)
                 print(f"{args.model or path} seed {seed} context {name:<8} {diagnosed.score(returns)}", flush=True)
+
 
 if __name__ == "__main__":
     main()

@@ -52,18 +52,18 @@ def per_update_ms(step, device: str, calls: int = 60) -> float:
     return 1000 * (time.perf_counter() - start) / calls
 
 
-def sac_step(k: int, device: str, precision: str = "fp32"):
+def sac_step(k: int, device: str, precision: str = "fp32", config: sac.SACConfig = SAC_CONFIG):
     """A fresh K-task SAC and the function that samples and applies one update."""
     torch.manual_seed(0)
-    config = replace(SAC_CONFIG, precision=precision)
+    config = replace(config, precision=precision)
     agent = sac.SAC(k, OBS_DIM, ACT_DIM, -np.ones(ACT_DIM), np.ones(ACT_DIM), config).to(device)
     buffer = sac.ReplayBuffer.from_batches(random_batches(np.random.default_rng(0), k), device)
     return agent, buffer, lambda: agent.update(buffer.sample(config.batch_size))
 
 
-def bcq_step(k: int, device: str, precision: str = "fp32"):
+def bcq_step(k: int, device: str, precision: str = "fp32", config: bcq.BCQConfig = BCQ_CONFIG):
     torch.manual_seed(0)
-    config = replace(BCQ_CONFIG, precision=precision)
+    config = replace(config, precision=precision)
     agent = bcq.BCQ(k, OBS_DIM, ACT_DIM, 1.0, config).to(device)
     sampler = bcq.BatchSampler(random_batches(np.random.default_rng(0), k), device)
     return lambda: agent.update(sampler.sample(config.batch_size, config, agent.generator.latent_dim))
