@@ -60,6 +60,7 @@ class BCQConfig:
     hidden2: int = _doc(300, "second hidden layer of the perturbation model and the critics")
     vae_hidden: int = _doc(750, "width of the VAE's two encoder and two decoder layers")
     lr: float = _doc(3e-4, "Adam learning rate of every network")
+    cosine_decay: bool = _doc(False, "anneal every learning rate to zero over the updates (cosine)")
     gamma: float = _doc(0.99, "discount factor")
     tau: float = _doc(0.005, "Polyak rate of the target networks")
     lmbda: float = _doc(0.75, "weight of min(Q1, Q2) against max(Q1, Q2) in the target")
@@ -384,12 +385,17 @@ def train(batches: list[dict[str, np.ndarray]], max_action: float, config: BCQCo
     sampler = BatchSampler(batches, device)
     agent = BCQ(sampler.k, batches[0]["obs"].shape[1], batches[0]["actions"].shape[1], max_action,
                 config).to(device)
-    parts = {"agent": agent, "generator_opt": agent.generator_opt, "perturbation_opt": agent.perturbation_opt,
-             "critic_opt": agent.critic_opt}
+    optimizers = {"generator_opt": agent.generator_opt, "perturbation_opt": agent.perturbation_opt,
+                  "critic_opt": agent.critic_opt}
+    schedules = {f"{name}_schedule": torch.optim.lr_scheduler.CosineAnnealingLR(opt, config.updates)
+                 for name, opt in optimizers.items()} if config.cosine_decay else {}
+    parts = {"agent": agent, **optimizers, **schedules}
     first = 1 if resume is None else restore_training_state(parts, resume) + 1
     start = time.perf_counter()
     for update in range(first, config.updates + 1):
         losses = agent.update(sampler.sample(config.batch_size, config, agent.generator.latent_dim))
+        for schedule in schedules.values():
+            schedule.step()
         if update % progress_every == 0 or update == config.updates:
             if progress:  # the only host sync, once every `progress_every` updates
                 progress(update, {"ups": (update - first + 1) / (time.perf_counter() - start),

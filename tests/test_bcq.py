@@ -107,10 +107,14 @@ def test_the_parts_bcq_copies_from_sac_are_still_the_same_source():
     assert inspect.getsource(sac.TwinCritic).rstrip() == bcq_critic.rstrip()
 
 
-def test_training_resumed_from_a_checkpoint_equals_an_uninterrupted_one():
-    config = replace(bcq.BCQConfig(), hidden1=16, hidden2=16, vae_hidden=16, batch_size=16, updates=40)
+@pytest.mark.parametrize("cosine_decay", [False, True])
+def test_training_resumed_from_a_checkpoint_equals_an_uninterrupted_one(cosine_decay):
+    config = replace(bcq.BCQConfig(), hidden1=16, hidden2=16, vae_hidden=16, batch_size=16, updates=40,
+                     cosine_decay=cosine_decay)
     batches = random_batches(2, 200, 3, 2)
     whole = bcq.train(batches, 1.0, config, seed=5, progress_every=10)
+    final_lrs = [opt.param_groups[0]["lr"] for opt in (whole.generator_opt, whole.perturbation_opt, whole.critic_opt)]
+    assert final_lrs == pytest.approx([0.0] * 3 if cosine_decay else [config.lr] * 3, abs=1e-12)
     states = {}
     bcq.train(batches, 1.0, config, seed=5, progress_every=10,
               checkpoint=lambda update, state: states.setdefault(update, state()))
