@@ -85,10 +85,11 @@ TOY_DISTILL = dict(lr=1e-3, cosine_decay=True, batch_per_task=128, empty_context
 # (BENCHMARKS.md has the measured wall times): SAC hidden 128 instead of 256 and 0.5 updates per env
 # step instead of 1; 40k env steps per MDP on hopper instead of 1M (halfcheetah keeps the paper's
 # 60k: at 30k no agent in the data runs); BCQ 20k updates at 128-wide networks and VAE instead of
-# 400-300 / 750; on hopper tiMe 20k updates instead of 200k (HOPPER_DISTILL below); on halfcheetah a
-# 2x128 set encoder and 3x128 Q_S instead of 7x512 and 8x512. BCQ's targets keep Fujimoto's 10
-# perturbed proposals at the next state: with 5 the teachers train 1.4x faster and earn the same on
-# seeds 1 and 2 (1.01 and 1.02 of the 10's, 10 episodes per train task), but tiMe distilled from them,
+# 400-300 / 750 (halfcheetah: 10k at lr 6e-4, below); on hopper tiMe 20k updates instead of 200k
+# (HOPPER_DISTILL below); on halfcheetah a 2x128 set encoder and 3x128 Q_S instead of 7x512 and
+# 8x512. BCQ's targets keep Fujimoto's 10 perturbed proposals at the next state: with 5 the
+# teachers train 1.4x faster and earn the same on seeds 1 and 2 (1.01 and 1.02 of the 10's, 10
+# episodes per train task), but tiMe distilled from them,
 # as tested over 4 rollout seeds, kept 0.96 instead of 0.92 of the old teachers on seed 2 and 0.83
 # instead of 0.87 on seed 1, which the rule set before that run counts as a loss (BENCHMARKS.md "five
 # target proposals"). A SAC minibatch of 128 instead of 256 made collect 1.5x faster but its data
@@ -108,10 +109,12 @@ TOY_DISTILL = dict(lr=1e-3, cosine_decay=True, batch_per_task=128, empty_context
 # 90 minutes (on an AVX2-only AMD EPYC, fp32, seed 0 from nothing: 144 min, collect 47 and extract 54
 # of them; seed 1 with freed memory kept, 109 min. Half the teachers' updates keep 0.91 of their return,
 # half the distillation's 0.88 instead of 0.96 given the MDP, so neither cut is taken; BENCHMARKS.md
-# "Can a smaller budget fit 90 minutes". Half the teachers' updates at twice the lr, 6e-4, kept 0.998
-# and 0.990 of them on seeds 1 and 2, annealed to zero (``cosine_decay``) 0.80; no tiMe has been
-# distilled from the former yet, so it is not taken; BENCHMARKS.md "five target proposals on a second
-# seed"). The oracle always gets the collect phase's budget.
+# "Can a smaller budget fit 90 minutes"). Half the teachers' updates at twice the lr, 6e-4, is
+# taken: those teachers kept 0.998 and 0.990 of the 20k teachers at 3e-4 on seeds 1 and 2 (annealed
+# to zero, ``cosine_decay``, 0.80), and tiMe distilled from them, as tested over 4 rollout seeds,
+# kept 0.865 and 0.90 of the old teachers against the old tiMe's 0.869 and 0.92, inside the 0.97x
+# set before the runs; the extract phase took 23-24 min instead of 35-43 (BENCHMARKS.md "BCQ at
+# half its updates and twice the rate, distilled"). The oracle always gets the collect phase's budget.
 # Phase 1 and the distillation read only the later half of each buffer (``recent_fraction`` 0.5):
 # the collecting SAC learns to run after 30-40k of its 60k steps, and BCQ on the whole buffer stands
 # at targets where the SAC ran. On seed 1's buffers (train tasks, diagnose seed) the teachers' return
@@ -193,7 +196,7 @@ PRESETS: dict[str, dict[str, dict]] = {
         "halfcheetah": dict(
             collect=dict(total_steps=60_000, learning_starts=2_000, hidden=128, update_ratio=0.5,
                          eval_every=2_000),
-            teacher=dict(hidden1=128, hidden2=128, vae_hidden=128, updates=20_000),
+            teacher=dict(hidden1=128, hidden2=128, vae_hidden=128, updates=10_000, lr=6e-4),
             batch_sac=dict(hidden=128), batch_sac_updates=10_000,
             distill=dict(HALFCHEETAH_DISTILL, embedding_dim=64, encoder_layers=2, encoder_width=128, q_layers=3,
                          q_width=128, test_context="episode"), episodes=2, precision="bf16", recent_fraction=0.5),
@@ -229,12 +232,13 @@ PRESETS: dict[str, dict[str, dict]] = {
 # last transition as its context at test: acting on the whole episode lowered tiMe vs its teachers
 # on its train tasks from 1.04 / 1.01 / 1.11 to 0.94 / 1.00 / 1.07 on its three seeds (3 rollout
 # seeds each), and raised the tasks below halfway from random to the teacher from 3 of 144 to 14.
-# Its G_S stays 3x512, the size its three seeds were measured with (4x768 was chosen on the velocity
-# family's later-half data and not measured here).
+# Its G_S stays 3x512 and its teachers BCQ's 20k updates at 3e-4, what its three seeds were measured
+# with (4x768 and 10k updates at 6e-4 were chosen on the velocity family and not measured here).
 for _preset in PRESETS:
     PRESETS[_preset]["halfcheetah-mass"] = PRESETS[_preset]["halfcheetah"]
 PRESETS["default"]["halfcheetah-mass"] = dict(
     PRESETS["default"]["halfcheetah"], recent_fraction=1.0,
+    teacher=dict(PRESETS["default"]["halfcheetah"]["teacher"], updates=20_000, lr=3e-4),
     distill=dict(PRESETS["default"]["halfcheetah"]["distill"], test_context="recent", generator_layers=3,
                  generator_width=512))
 # A family from any gymnasium env (``bmrl run --env-id``) gets budgets nobody measured on that env:
