@@ -89,11 +89,11 @@ TOY_DISTILL = dict(lr=1e-3, cosine_decay=True, batch_per_task=128, empty_context
 # (HOPPER_DISTILL below); on halfcheetah a 2x128 set encoder and 3x128 Q_S instead of 7x512 and
 # 8x512. BCQ's targets keep Fujimoto's 10 perturbed proposals at the next state: with 5 the
 # teachers train 1.4x faster and earn the same on seeds 1 and 2 (1.01 and 1.02 of the 10's, 10
-# episodes per train task), but tiMe distilled from them,
-# as tested over 4 rollout seeds, kept 0.96 instead of 0.92 of the old teachers on seed 2 and 0.83
-# instead of 0.87 on seed 1, which the rule set before that run counts as a loss (BENCHMARKS.md "five
-# target proposals"). A SAC minibatch of 128 instead of 256 made collect 1.5x faster but its data
-# worse (the later half's return -82 against -68 per 200 steps), so collect keeps 256.
+# episodes per train task), but tiMe distilled from them, as tested over 4 rollout seeds, kept 0.96
+# instead of 0.92 of the old teachers on seed 2 and 0.83 instead of 0.87 on seed 1, which the rule
+# set before that run counts as a loss (BENCHMARKS.md "five target proposals"). A SAC minibatch of
+# 128 instead of 256 made collect 1.5x faster but its data worse (the later half's return -82
+# against -68 per 200 steps), so collect keeps 256.
 # The halfcheetah distillation departs further, from what its diagnosis showed (BENCHMARKS.md,
 # "Where the distillation loses"): Q_j differs between BCQ's candidate actions at a state by 0.1,
 # forty times less than Q_S's error at the data's actions, so Q_S learns those differences
