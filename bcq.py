@@ -14,8 +14,8 @@ the total loss is their sum, so agent k of the batched model learns exactly as a
 MDP k's batch. All noise of an update is drawn with the minibatch.
 
 ``precision="bf16"`` runs each update's forward passes under bfloat16 autocast, weights and Adam in
-float32 and the critics' outputs kept in float32: about 1.65x faster at K = 29 on a CPU with AMX, a
-slower at K = 1 (0.73-0.83x). The default is float32.
+float32 and the critics' outputs kept in float32: about 1.65x faster at K = 29 on a CPU with AMX, and
+slower at K = 1 (SAC 0.83x, BCQ 0.73x). The default is float32.
 
 This file imports nothing from its project: ``python bcq.py --help`` works wherever it is copied.
 """
@@ -186,7 +186,7 @@ class BCQ(nn.Module):
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.perturbation_target.requires_grad_(False)
         self.critic_target.requires_grad_(False)
-        # fused: Adam in one kernel per optimizer, 4% (K = 29) to 11% (K = 1) off a SAC update on a CPU
+        # fused: Adam in one kernel per optimizer (measured on SAC's update: 4% (K = 29) to 11% (K = 1) off, CPU)
         self.generator_opt = torch.optim.Adam(self.generator.parameters(), lr=config.lr, fused=True)
         self.perturbation_opt = torch.optim.Adam(self.perturbation.parameters(), lr=config.lr, fused=True)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=config.lr, fused=True)
@@ -505,7 +505,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--out", default="bcq.safetensors", help="weights file to write")
     for f in fields(BCQConfig):
-        parser.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default), default=f.default,
+        # type=bool would read "False" as True
+        kind = (lambda v: v.lower() in ("1", "true", "yes")) if isinstance(f.default, bool) else type(f.default)
+        parser.add_argument(f"--{f.name.replace('_', '-')}", type=kind, default=f.default,
                             choices=PRECISIONS if f.name == "precision" else None, help=f.metadata["help"])
     args = parser.parse_args(argv)
     config = BCQConfig(**{f.name: getattr(args, f.name) for f in fields(BCQConfig)})

@@ -125,8 +125,8 @@ SEED = typer.Option(0, help="random seed of every phase")
 DEVICE = typer.Option("auto", help="auto, cpu or cuda (a run may move between machines)")
 PRECISION = typer.Option("auto", help="fp32, or bf16: SAC and BCQ updates under bfloat16 autocast, critic "
                          "outputs in fp32, about 1.65x faster K = 29 updates on a CPU with AMX (BENCHMARKS.md); "
-                         "auto: the preset's choice (bf16 for halfcheetah's default) where the hardware has bf16 "
-                         "units, else fp32")
+                         "auto: the preset's choice (bf16 for the default of halfcheetah and halfcheetah-mass) "
+                         "where the hardware has bf16 units, else fp32")
 CHECKPOINT_EVERY = typer.Option(pipeline.CHECKPOINT_EVERY_S, "--checkpoint-every", min=0,
                                 help="seconds between checkpoints inside a phase's training: a kill loses at most "
                                 "about this much, and the same command goes on from the last one")
@@ -286,6 +286,8 @@ def evaluate(
         how = how_to_run(checkpoint_every, engine, ray_address, ray_cpus, ray_gpus, ray_retries)
         folder = how(pipeline.Run.open(run, device))
         pipeline.checked_episodes(episodes, folder.config)
+        if oracle and not folder.offline:  # the oracle's training is long: not for a run with nothing to test
+            folder.require("distill")
         with RichProgress() as progress:
             if oracle:
                 pipeline.oracle(folder, progress)

@@ -99,6 +99,9 @@ def read_buffer_folder(folder: Path) -> tuple[list[Mdp], dict]:
         raise BadInput(f'{folder / TASKS_FILE} must hold {{"family": ... (or "env_id": ..., or "action_bound": ...), '
                        '"parameter": ..., "files": {"task_00.npz": task value, ...}}')
     family, bound = spec.get("family", spec.get("env_id")), spec.get("action_bound")
+    if not isinstance(spec["parameter"], str) or not spec["parameter"]:
+        raise BadInput(f"{folder / TASKS_FILE}: parameter must be the task's keyword, a string, "
+                       f"got {spec['parameter']!r}")
     if "family" in spec and family not in envs.FAMILIES:
         raise BadInput(f"{folder / TASKS_FILE}: unknown family {family!r}; choose one of {', '.join(envs.FAMILIES)}")
     if "family" in spec and spec["parameter"] != envs.FAMILIES[family].parameter:

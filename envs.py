@@ -234,8 +234,8 @@ class Family:
     def contains(self, task: float) -> bool:
         return bool(np.isfinite(task)) and self.low - 1e-9 <= task <= self.high + 1e-9
 
-    def make(self, task: float, **kwargs) -> gym.Env:
-        return gym.make(self.env_id, **{self.parameter: float(task)}, **kwargs)
+    def make(self, task: float) -> gym.Env:
+        return gym.make(self.env_id, **{self.parameter: float(task)})
 
 
 FAMILIES: dict[str, Family] = {

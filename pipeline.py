@@ -279,7 +279,9 @@ def phase_settings(preset: str, family: str, precision: str = "fp32") -> dict:
     }
 
 
-# What each phase adds to the run's seed, so that no two phases draw the same random numbers. A run
+# What each phase adds to the run's seed, so that no two phases draw the same random numbers; one pair
+# does: the oracle's SAC evaluates at its seed + 10_000, the diagnose seed, but on the test tasks, and
+# diagnose on the train tasks (where a test task is a train task, the oracle is not trained). A run
 # records the table in config.json ("seed_offsets"); runs from before the table use these values,
 # which are the ones those runs had. (sac.py and bcq.py add 10_000 for their own evaluations, and
 # tiMe.py's command line 20_000 for its test: those stay each file's own business.) Group g of a
@@ -525,6 +527,10 @@ def read_config(path: Path) -> dict:
     return config
 
 
+COUNTS = ("updates", "batch_size", "batch_per_task", "total_steps", "context_size", "eval_every",
+          "eval_episodes")
+
+
 def check_phase_settings(path: Path, phases: dict) -> None:
     """Build every phase's settings as the phase will, so that a setting a user mistyped or set out
     of range in config.json is one line before any work, not a traceback an hour into the run."""
@@ -544,6 +550,21 @@ def check_phase_settings(path: Path, phases: dict) -> None:
             settings_class(**settings)
         except (TypeError, ValueError) as e:
             raise BadInput(f"{path}/config.json: phases.{name}: {e}") from None
+    # counts the dataclasses take as they come but no phase can run with: none at all is a traceback later
+    counts = {f"{name}.{key}": settings[key] for name, _, settings in parts for key in COUNTS if key in settings}
+    counts["extract.batch_sac.updates"] = phases["extract"]["batch_sac"].get("updates")
+    if teacher["kind"] == "batch_sac":
+        counts["extract.teacher.updates"] = teacher.get("updates")
+    whole = lambda value: isinstance(value, int) and not isinstance(value, bool)  # noqa: E731 (true is a bool, a bool an int)
+    for name, value in counts.items():
+        if not whole(value) or value < 1:
+            raise BadInput(f"{path}/config.json: phases.{name} must be a whole number of at least 1, got {value!r}")
+    episodes = phases.get("evaluate", {}).get("episodes")
+    if not whole(episodes) or not 1 <= episodes <= MAX_EPISODES:
+        raise BadInput(f"{path}/config.json: phases.evaluate.episodes must be in [1, {MAX_EPISODES}], got {episodes!r}")
+    fraction = phases["extract"].get("recent_fraction", 1.0)
+    if not isinstance(fraction, (int, float)) or isinstance(fraction, bool) or not 0 < fraction <= 1:
+        raise BadInput(f"{path}/config.json: phases.extract.recent_fraction must be in (0, 1], got {fraction!r}")
 
 
 def refuse_diverged(name: str, network: torch.nn.Module) -> None:
@@ -791,7 +812,7 @@ class Run:
         """The run's K batches, checked against the family's env: BadInput if anything is off, and a
         line of warning on ``progress`` for values out of the env's range."""
         if "collect" not in self.done():
-            raise BadInput(f"{self.path} has no complete buffers: run `bmrl collect` first")
+            raise BadInput(f"{self.path} has no complete buffers: `bmrl run --out {self.path}` collects them")
         obs_dim, act_dim, max_action = self.spaces()
         batches = []
         for k in range(self.config["mdps"]):

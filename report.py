@@ -496,9 +496,33 @@ def load_json(run: Path, name: str) -> dict | None:
         raise ValueError(f"{path}: not a readable JSON file ({e})") from None
     if not isinstance(found, dict):
         raise ValueError(f"{path} is damaged (not a JSON object): re-run the phase that wrote it")
-    if missing := [key for key in RECORD_KEYS[name] if key not in found]:
-        raise ValueError(f"{path} is damaged (it lacks {', '.join(missing)}): re-run the phase that wrote it")
+    if why := record_problem(name, found):
+        raise ValueError(f"{path} is damaged ({why}): re-run the phase that wrote it")
     return found
+
+
+DIAGNOSIS_ROW_KEYS = ("policy", "proposer", "ranker", "embedding", "return_mean", "vs_teacher", "returns")
+
+
+def record_problem(name: str, found: dict) -> str | None:
+    """What a record lacks of what the report reads in it, or None."""
+    if missing := [key for key in RECORD_KEYS[name] if key not in found]:
+        return f"it lacks {', '.join(missing)}"
+    if name == "model/fidelity.json":
+        if not isinstance(found["mean"], dict) or not isinstance(found["per_task"], list):
+            return "its mean or per_task is not a record"
+        if not isinstance(found["probe"], dict) or "r2_buffer" not in found["probe"]:
+            return "its probe lacks r2_buffer"
+    if name == "eval/diagnosis.json":
+        rows = found["rows"]
+        if not isinstance(rows, list) or not all(isinstance(row, dict) for row in rows):
+            return "its rows are not records"
+        if missing := sorted({key for row in rows for key in DIAGNOSIS_ROW_KEYS if key not in row}):
+            return f"a row lacks {', '.join(missing)}"
+        # each row is scored against these two
+        if rows and (missing := [p for p in ("teacher", "random") if p not in {row["policy"] for row in rows}]):
+            return f"it has no {' or '.join(missing)} row"
+    return None
 
 
 def evaluation_probe_r2(run: Path, fidelity: dict) -> dict[str, float]:

@@ -16,8 +16,8 @@ test check agent k of the batched model against a lone agent, and keeps the upda
 synchronisation.
 
 ``precision="bf16"`` runs each update's forward passes under bfloat16 autocast, weights and Adam in
-float32 and the critics' outputs kept in float32: about 1.65x faster at K = 29 on a CPU with AMX, a
-slower at K = 1 (0.73-0.83x). The default is float32.
+float32 and the critics' outputs kept in float32: about 1.65x faster at K = 29 on a CPU with AMX, and
+slower at K = 1 (SAC 0.83x, BCQ 0.73x). The default is float32.
 
 This file imports nothing from its project; ``python sac.py --help`` works wherever it is copied.
 Env ids of a module that registers them on import work as ``"module:namespace/Id-v0"``.

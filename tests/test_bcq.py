@@ -94,6 +94,26 @@ def test_bcq_runs_copied_alone(tmp_path):
     assert (tmp_path / "w.safetensors").exists()
 
 
+def test_bcq_command_line_reads_a_false_flag_as_false(tmp_path, monkeypatch):
+    """argparse's type=bool would take "False" for True: the flag must switch annealing off."""
+    with open(tmp_path / "b.npz", "wb") as f:
+        np.savez(f, **random_walks(0.0, episodes=2, seed=0))
+    seen = []
+
+    class Parsed(Exception):
+        pass
+
+    def train(batches, max_action, config, *args):
+        seen.append(config)
+        raise Parsed
+
+    monkeypatch.setattr(bcq, "train", train)
+    for flag, expected in (("False", False), ("true", True), ("0", False)):
+        with pytest.raises(Parsed):
+            bcq.main([str(tmp_path / "b.npz"), "--cosine-decay", flag])
+        assert seen[-1].cosine_decay is expected, flag
+
+
 def test_the_parts_bcq_copies_from_sac_are_still_the_same_source():
     """bcq.py and sac.py each run alone, so each holds its own copy of these; they must not drift apart."""
     same = lambda name: inspect.getsource(getattr(sac, name)) == inspect.getsource(getattr(bcq, name))  # noqa: E731

@@ -223,9 +223,9 @@ def test_refused_minari_datasets(fragment, walks, minari, tmp_path):
 
 
 def test_refused_buffer_folders(walks, tmp_path):
-    def refused(fragment, batches=walks, tasks=TASKS, out=tmp_path / "run", **spec):
+    def refused(fragment, batches=walks, tasks=TASKS, **spec):
         folder = write_buffer_folder(tmp_path / f"case{len(list(tmp_path.iterdir()))}", batches, tasks, **spec)
-        assert_bad_input(invoke("import", folder, "--out", out, "--preset", "smoke"), fragment)
+        assert_bad_input(invoke("import", folder, "--out", tmp_path / "run", "--preset", "smoke"), fragment)
         assert not (tmp_path / "run").exists()
         return folder
 
@@ -356,3 +356,5 @@ def test_buffer_folders_of_any_env_or_of_none(tmp_path):
     assert_bad_input(invoke("import", folder, "--out", tmp_path / "o2"), "actions beyond the bound 1")
     (folder / "tasks.json").write_text(json.dumps({**spec, "env_id": "Pendulum-v1"}))
     assert_bad_input(invoke("import", folder, "--out", tmp_path / "o3"), "must hold")
+    (folder / "tasks.json").write_text(json.dumps({**spec, "parameter": ["g"]}))
+    assert_bad_input(invoke("import", folder, "--out", tmp_path / "o4"), "parameter must be the task's keyword")

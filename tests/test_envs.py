@@ -205,7 +205,8 @@ def test_thermostat_a_memoryless_controller_loses_against_each_building_s_own():
     print(f"best common controller: normalized {np.round(normalized, 2)}, mean {normalized.mean():.2f}; returns "
           f"{best.mean():.0f}, own {own.mean():.0f}, random {random.mean():.0f}")
     assert (own > -40).all()  # each building's own controller keeps within about 0.3 K of 20 °C
-    assert normalized.mean() < 0.8 and normalized.min() < 0.65, normalized
+    # the figures envs.py and the README quote
+    assert normalized.mean() == pytest.approx(0.63, abs=0.01) and normalized.min() == pytest.approx(0.08, abs=0.01)
 
 
 def test_halfcheetah_mass_scales_every_body_mass_and_nothing_else():

@@ -182,7 +182,10 @@ def test_a_mistyped_or_out_of_range_setting_in_config_is_one_line(smoke_run, tmp
     original = json.loads((run / "config.json").read_text())
     edits = [(("distill", "holdout_fraction"), 1.0, "phases.distill: holdout_fraction must be in [0, 1)"),
              (("collect", "polcy_lr"), 1e-3,
-              "phases.collect: SACConfig.__init__() got an unexpected keyword argument 'polcy_lr'")]
+              "phases.collect: SACConfig.__init__() got an unexpected keyword argument 'polcy_lr'"),
+             (("distill", "updates"), 0, "phases.distill.updates must be a whole number of at least 1, got 0"),
+             (("evaluate", "episodes"), "2", "phases.evaluate.episodes must be in [1, 1000], got '2'"),
+             (("extract", "recent_fraction"), 0, "phases.extract.recent_fraction must be in (0, 1], got 0")]
     for (phase, key), value, message in edits:
         config = json.loads(json.dumps(original))
         config["phases"][phase][key] = value
@@ -204,6 +207,25 @@ def test_a_record_that_parses_but_is_not_the_phase_s_is_one_line(smoke_run, tmp_
     run = copy_of(smoke_run, tmp_path, "second")
     (run / "eval" / "diagnosis.json").write_text(json.dumps({"tasks": [0.0]}))
     assert_bad_input(invoke("report", run), "diagnosis.json is damaged (it lacks rows)")
+    diagnosis = json.loads((smoke_run / "eval" / "diagnosis.json").read_text())
+    for rows, why in (([{"policy": "x"}], "a row lacks embedding, proposer, ranker, return_mean, returns, vs_teacher"),
+                      ([row for row in diagnosis["rows"] if row["policy"] != "random"], "it has no random row"),
+                      ([1, 2], "its rows are not records")):
+        (run / "eval" / "diagnosis.json").write_text(json.dumps({**diagnosis, "rows": rows}))
+        assert_bad_input(invoke("report", run), f"diagnosis.json is damaged ({why})")
+    (run / "eval" / "diagnosis.json").write_text(json.dumps(diagnosis))
+    fidelity = json.loads((smoke_run / "model" / "fidelity.json").read_text())
+    (run / "model" / "fidelity.json").write_text(json.dumps({**fidelity, "probe": {}}))
+    assert_bad_input(invoke("report", run), "fidelity.json is damaged (its probe lacks r2_buffer)")
+
+
+def test_evaluate_with_the_oracle_refuses_a_run_with_no_model_before_training_the_oracle(smoke_run, tmp_path):
+    run = copy_of(smoke_run, tmp_path)
+    done = json.loads((run / "phases.json").read_text())
+    (run / "phases.json").write_text(json.dumps({key: done[key] for key in ("collect", "extract")}))
+    before = snapshot(run)  # a run made with --no-oracle: the oracle would be the collect phase's SAC
+    assert_bad_input(invoke("evaluate", run, "--oracle"), "has no distill phase yet")
+    assert snapshot(run) == before and not (run / "oracle").exists()
 
 
 def test_evaluate_reads_what_it_merges_into_before_it_writes(smoke_run, tmp_path):

@@ -235,7 +235,8 @@ print(json.dumps({"faults": statistics.median(windows), "windows": windows,
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc")
 def test_kept_freed_memory_spares_the_page_faults_of_an_update_and_changes_no_byte():
-    env = {name: value for name, value in os.environ.items() if not name.startswith("MALLOC_")}
+    env = {name: value for name, value in os.environ.items()
+           if not name.startswith("MALLOC_") and name != "GLIBC_TUNABLES"}
     env["OMP_NUM_THREADS"] = "1"
     sides = {}
     for side in ("default", "kept"):

@@ -1,5 +1,6 @@
 """report.py on fabricated run folders: the normalized-score arithmetic and every figure."""
 
+import inspect
 import json
 
 import numpy as np
@@ -8,6 +9,7 @@ from helpers import invoke
 
 import pipeline
 import report
+import tiMe
 
 TRAIN, TEST = [0.0, 1.0, 2.0], [0.5, 1.5]
 
@@ -187,3 +189,12 @@ def test_embedding_pc1_is_monotone_only_where_the_embedding_follows_the_task(tmp
     shown = " ".join(result.output.split())
     assert ("principal component is not monotone in the task over the 6 evaluated tasks, 1 of 5 steps between "
             "neighbouring tasks against its trend") in shown
+
+
+def test_the_probe_r2_of_the_report_is_the_fidelity_file_s():
+    """report.py imports nothing of the project, so it holds its own copy of tiMe.py's R²: the
+    evaluation's probe R² and the buffer contexts' must stay one measure."""
+    assert inspect.getsource(report.r_squared) == inspect.getsource(tiMe.r_squared)
+    targets = np.array([0.0, 1.0, 2.0, 3.0])
+    assert report.r_squared(targets, targets) == 1.0
+    assert report.r_squared(np.full(4, targets.mean()), targets) == 0.0
