@@ -321,7 +321,7 @@ def test_dynamics_families_run_end_to_end_on_the_smoke_preset(tmp_path, family, 
     records = json.loads((out / "eval" / "results.json").read_text())
     assert {r["method"] for r in records} == {"tiMe", "teacher", "oracle", "batch_sac", "bcq_merged", "random"}
     assert sorted(r["task"] for r in records if r["method"] == "oracle") == pytest.approx(fam.test_tasks)
-    # train, test and the midpoints between train tasks (with 2 MDPs of halfcheetah-mass, a test task)
+    # train, test and the midpoints between train tasks
     tiMe_tasks = sorted(r["task"] for r in records if r["method"] == "tiMe")
     assert tiMe_tasks == pytest.approx(sorted({*config["train_tasks"], *fam.test_tasks, *pipeline.sweep_tasks(config)}))
     # the thermostat reports no velocity; halfcheetah-mass does, but has no target to sweep it against
