@@ -527,6 +527,11 @@ def read_config(path: Path) -> dict:
     return config
 
 
+def whole_number(value) -> bool:
+    """An int from JSON, not a bool (which Python counts as an int)."""
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
 COUNTS = ("updates", "batch_size", "batch_per_task", "total_steps", "context_size", "eval_every",
           "eval_episodes")
 
@@ -541,6 +546,7 @@ def check_phase_settings(path: Path, phases: dict) -> None:
                  ("distill", tiMe.TiMeConfig, phases["distill"])]
         parts.append(("extract.teacher.bcq", bcq.BCQConfig, teacher["bcq"]) if teacher["kind"] == "bcq" else
                      ("extract.teacher.sac", sac.SACConfig, teacher["sac"]))
+        episodes, fraction = phases["evaluate"]["episodes"], phases["extract"].get("recent_fraction", 1.0)
     except (KeyError, TypeError) as e:
         why = f"no {e}" if isinstance(e, KeyError) else e
         raise BadInput(f"{path}/config.json: its phase settings are damaged ({why}): restore them, "
@@ -555,15 +561,12 @@ def check_phase_settings(path: Path, phases: dict) -> None:
     counts["extract.batch_sac.updates"] = phases["extract"]["batch_sac"].get("updates")
     if teacher["kind"] == "batch_sac":
         counts["extract.teacher.updates"] = teacher.get("updates")
-    whole = lambda value: isinstance(value, int) and not isinstance(value, bool)  # noqa: E731 (true is a bool, a bool an int)
     for name, value in counts.items():
-        if not whole(value) or value < 1:
+        if not whole_number(value) or value < 1:
             raise BadInput(f"{path}/config.json: phases.{name} must be a whole number of at least 1, got {value!r}")
-    episodes = phases.get("evaluate", {}).get("episodes")
-    if not whole(episodes) or not 1 <= episodes <= MAX_EPISODES:
+    if not whole_number(episodes) or not 1 <= episodes <= MAX_EPISODES:
         raise BadInput(f"{path}/config.json: phases.evaluate.episodes must be in [1, {MAX_EPISODES}], got {episodes!r}")
-    fraction = phases["extract"].get("recent_fraction", 1.0)
-    if not isinstance(fraction, (int, float)) or isinstance(fraction, bool) or not 0 < fraction <= 1:
+    if not (whole_number(fraction) or isinstance(fraction, float)) or not 0 < fraction <= 1:
         raise BadInput(f"{path}/config.json: phases.extract.recent_fraction must be in (0, 1], got {fraction!r}")
 
 

@@ -101,7 +101,7 @@ def test_bcq_command_line_reads_a_false_flag_as_false(tmp_path, monkeypatch):
     seen = []
 
     class Parsed(Exception):
-        pass
+        """Raised in place of training, once the command line is parsed."""
 
     def train(batches, max_action, config, *args):
         seen.append(config)
