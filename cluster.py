@@ -31,6 +31,18 @@ class ClusterError(Exception):
     """A group that failed, or an engine that cannot start: one line for the user."""
 
 
+class FinalError(Exception):
+    """An error that running the job again would only repeat (bad input, a training that diverged
+    from its seed): Ray does not retry it."""
+
+
+@dataclass
+class Failed:
+    """What a Ray task returns instead of raising a ``FinalError``: Ray retries whatever a task raises."""
+
+    reason: str
+
+
 @dataclass
 class Job:
     """One group's share of a phase. ``work(progress, *args, **local())`` returns the files it made;
@@ -108,7 +120,10 @@ def run_job(work: Callable[..., dict[str, bytes]], args: tuple, threads: int, pr
     """A job inside a Ray worker, at the driver's thread count (Ray sets a worker's to its CPUs)."""
     torch.set_num_threads(threads)
     keep_freed_memory()
-    return work(progress, *args)
+    try:
+        return work(progress, *args)
+    except FinalError as e:
+        return Failed(str(e))
 
 
 class QueueProgress:
@@ -193,6 +208,8 @@ def run_on_ray(jobs: list[Job], progress, on_done, options: RayOptions) -> None:
                     reason = str(cause).strip().splitlines()[-1] if str(cause).strip() else type(cause).__name__
                     raise ClusterError(f"{job.name} failed on Ray after {options.max_retries} retries: "
                                        f"{reason}") from None
+                if isinstance(files, Failed):
+                    raise ClusterError(f"{job.name} failed on Ray, not retried: {files.reason}")
                 relay(queue, progress, bars)
                 on_done(job, files)
     finally:

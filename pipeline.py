@@ -46,8 +46,9 @@ import tiMe
 FAMILIES = envs.FAMILIES
 
 
-class BadInput(Exception):
-    """A user mistake, or a failure the user must act on: reported as one line with exit status 2."""
+class BadInput(cluster.FinalError):
+    """A user mistake, or a failure the user must act on: reported as one line with exit status 2 (and
+    not retried on Ray, where the same input fails the same way)."""
 
 
 # Sizes a user cannot reach by accident, so that a typo fails at once instead of hanging on a

@@ -196,6 +196,22 @@ def test_a_group_that_fails_on_ray_is_one_line_naming_it(ray_started, tmp_path):
     assert not (tmp_path / "run" / "phases.json").exists()
 
 
+def test_a_group_that_diverges_on_ray_is_tried_once(ray_started, tmp_path):
+    tries, reason = tmp_path / "tries", "collect SAC: q_loss is NaN or inf by update 7"
+
+    def diverging(progress, path):  # a local function: Ray's workers get it by value, as the test defines it
+        with open(path, "a") as f:
+            f.write("try\n")
+        raise pipeline.BadInput(reason)
+
+    job = cluster.Job("collect group 1/1", diverging, (str(tries),), key="collect_g00")
+    with pytest.raises(cluster.ClusterError) as raised:
+        cluster.run_on_ray([job], pipeline.PrintProgress(lambda _: None), lambda *_: None,
+                           cluster.RayOptions(max_retries=2))
+    assert str(raised.value) == f"collect group 1/1 failed on Ray, not retried: {reason}"
+    assert tries.read_text() == "try\n"  # not the three tries a worker's crash would get
+
+
 def test_without_ray_the_engine_says_how_to_install_it(monkeypatch, tmp_path):
     monkeypatch.setitem(sys.modules, "ray", None)
     assert_bad_input(invoke("collect", "point", "--preset", "smoke", "--groups", "2", "--engine", "ray",
