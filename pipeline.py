@@ -115,10 +115,11 @@ TOY_DISTILL = dict(lr=1e-3, cosine_decay=True, batch_per_task=128, empty_context
 # to zero, ``cosine_decay``, 0.80), and tiMe distilled from them, as tested over 4 rollout seeds,
 # kept 0.865 and 0.90 of the old teachers against the old tiMe's 0.869 and 0.92, inside the 0.97x
 # set before the runs; the extract phase took 23-24 min instead of 35-43 (BENCHMARKS.md "BCQ at
-# half its updates and twice the rate, distilled"). Seed 0 from nothing then took 90.8 min in fp32 on
-# that AMD EPYC. The distillation's 20k updates stay: 10k at 2e-3 fit G_S to 0.12 instead of 0.09 and,
-# given its MDP, kept 0.96 of the teachers instead of 1.01 on seed 2 (BENCHMARKS.md "seed 0 from
-# nothing on the AMD EPYC under BCQ at 10k"). The oracle always gets the collect phase's budget.
+# half its updates and twice the rate, distilled"). From nothing, in fp32 on 2-core AMD EPYCs, seeds
+# 0, 1 and 2 then took 90.8, 99.95 (a slower day) and 89.9 min. The distillation's 20k updates
+# stay: 10k at 2e-3 fit G_S to 0.12 instead of 0.09 and, given its MDP, kept 0.96 of the teachers
+# instead of 1.01 on seed 2 (BENCHMARKS.md "seed 0 from nothing on the AMD EPYC under BCQ at 10k").
+# The oracle always gets the collect phase's budget.
 # Phase 1 and the distillation read only the later half of each buffer (``recent_fraction`` 0.5):
 # the collecting SAC learns to run after 30-40k of its 60k steps, and BCQ on the whole buffer stands
 # at targets where the SAC ran. On seed 1's buffers (train tasks, diagnose seed) the teachers' return
