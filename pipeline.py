@@ -105,10 +105,12 @@ TOY_DISTILL = dict(lr=1e-3, cosine_decay=True, batch_per_task=128, empty_context
 # tested 0.75 -> 0.88; BENCHMARKS.md, "halfcheetah-29 under the new default"); on the later-half data
 # below, 4x768 (|G_S - G_j|² 0.12 -> 0.09 over seeds 0-2; tiMe as tested on the train tasks, 4 rollout
 # seeds each, -72.2 -> -65.6, tasks below halfway 28 -> 24 of 348; BENCHMARKS.md "a 4x768 G_S, adopted").
-# The paper's G_S is 7x750. Distill takes about 12 minutes instead of 10. Its SAC and BCQ updates
-# run in bf16 where the hardware has bf16 matrix units (``--precision auto``): fp32 does not fit the
-# 90 minutes (on an AVX2-only AMD EPYC, fp32, seed 0 from nothing: 144 min, collect 47 and extract 54
-# of them; seed 1 with freed memory kept, 109 min. Half the teachers' updates keep 0.91 of their return,
+# The paper's G_S is 7x750; 4x512 would save a third of the distillation but fit its teachers to 0.113
+# instead of 0.091 and, given its MDP, kept 0.91 of them instead of 0.95 (seed 1; BENCHMARKS.md "seed 2
+# from nothing on the AMD EPYC"). Distill takes about 12 minutes instead of 10. Its SAC and BCQ updates
+# run in bf16 where the hardware has bf16 matrix units (``--precision auto``): in fp32 the 20k teachers
+# did not fit the 90 minutes (on an AVX2-only AMD EPYC, fp32, seed 0 from nothing: 144 min, collect 47
+# and extract 54 of them; seed 1 with freed memory kept, 109 min. Half the teachers' updates keep 0.91 of their return,
 # half the distillation's 0.88 instead of 0.96 given the MDP, so neither cut is taken; BENCHMARKS.md
 # "Can a smaller budget fit 90 minutes"). Half the teachers' updates at twice the lr, 6e-4, is
 # taken: those teachers kept 0.998 and 0.990 of the 20k teachers at 3e-4 on seeds 1 and 2 (annealed
@@ -116,7 +118,8 @@ TOY_DISTILL = dict(lr=1e-3, cosine_decay=True, batch_per_task=128, empty_context
 # kept 0.865 and 0.90 of the old teachers against the old tiMe's 0.869 and 0.92, inside the 0.97x
 # set before the runs; the extract phase took 23-24 min instead of 35-43 (BENCHMARKS.md "BCQ at
 # half its updates and twice the rate, distilled"). From nothing, in fp32 on 2-core AMD EPYCs, seeds
-# 0, 1 and 2 then took 90.8, 99.95 (a slower day) and 89.9 min. The distillation's 20k updates
+# 0, 1 and 2 then took 90.8, 99.95 (a slower day) and 89.9 min; in bf16 on a 2-core Xeon with AMX,
+# seed 0 took 55.1 min (BENCHMARKS.md "from nothing on the Xeon in bf16"). The distillation's 20k updates
 # stay: 10k at 2e-3 fit G_S to 0.12 instead of 0.09 and, given its MDP, kept 0.96 of the teachers
 # instead of 1.01 on seed 2 (BENCHMARKS.md "seed 0 from nothing on the AMD EPYC under BCQ at 10k").
 # The oracle always gets the collect phase's budget.
