@@ -119,7 +119,7 @@ TOY_DISTILL = dict(lr=1e-3, cosine_decay=True, batch_per_task=128, empty_context
 # set before the runs; the extract phase took 23-24 min instead of 35-43 (BENCHMARKS.md "BCQ at
 # half its updates and twice the rate, distilled"). From nothing, in fp32 on 2-core AMD EPYCs, seeds
 # 0, 1 and 2 then took 90.8, 99.95 (a slower day) and 89.9 min; in bf16 on a 2-core Xeon with AMX,
-# seeds 0 and 1 took 55.1 and 54.1 min (BENCHMARKS.md "from nothing on the Xeon in bf16"). The
+# 55.1, 54.1 and 56.2 min (BENCHMARKS.md "from nothing on the Xeon in bf16", "a third seed"). The
 # distillation's 20k updates stay: 10k at 2e-3 fit G_S to 0.12 instead of 0.09 and, given its MDP,
 # kept 0.96 of the teachers instead of 1.01 on seed 2 (BENCHMARKS.md "seed 0 from nothing on the AMD
 # EPYC under BCQ at 10k").
