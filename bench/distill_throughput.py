@@ -39,6 +39,8 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+import random_data  # noqa: E402
+
 import bcq  # noqa: E402
 import pipeline  # noqa: E402
 import sac  # noqa: E402
@@ -60,15 +62,8 @@ def baseline_module(revision: str):
     return module
 
 
-def random_batches(size: dict, seed: int = 0) -> list[dict[str, np.ndarray]]:
-    rng = np.random.default_rng(seed)
-    n, d, a = size["n"], size["obs"], size["act"]
-    return [{"obs": rng.normal(size=(n, d)).astype(np.float32),
-             "actions": rng.uniform(-1, 1, (n, a)).astype(np.float32),
-             "rewards": rng.normal(size=n).astype(np.float32),
-             "next_obs": rng.normal(size=(n, d)).astype(np.float32),
-             "terminations": np.zeros(n, np.float32), "truncations": np.zeros(n, np.float32)}
-            for _ in range(size["k"])]
+def random_batches(size: dict) -> list[dict[str, np.ndarray]]:
+    return random_data.random_batches(size["k"], size["n"], size["obs"], size["act"])
 
 
 def teachers_and_config(family: str, module, precision: str, comparable: bool = True):

@@ -24,20 +24,12 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+from random_data import random_batches  # noqa: E402
+
 import bcq  # noqa: E402
 import sac  # noqa: E402
 
 K, OBS_DIM, ACT_DIM, SIZE, UPDATES = 4, 17, 6, 5_000, 50
-
-
-def random_batches(seed: int) -> list[dict[str, np.ndarray]]:
-    rng = np.random.default_rng(seed)
-    return [{"obs": rng.standard_normal((SIZE, OBS_DIM), dtype=np.float32),
-             "actions": rng.uniform(-1, 1, (SIZE, ACT_DIM)).astype(np.float32),
-             "rewards": rng.standard_normal(SIZE, dtype=np.float32),
-             "next_obs": rng.standard_normal((SIZE, OBS_DIM), dtype=np.float32),
-             "terminations": (rng.random(SIZE) < 0.05).astype(np.float32),
-             "truncations": np.zeros(SIZE, np.float32)} for _ in range(K)]
 
 
 def max_relative_difference(a: torch.nn.Module, b: torch.nn.Module) -> float:
@@ -64,7 +56,7 @@ def main() -> None:
     args = parser.parse_args()
     args.out_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(0)
-    batches = random_batches(0)
+    batches = random_batches(K, SIZE, OBS_DIM, ACT_DIM, termination_rate=0.05)
     buffer = sac.ReplayBuffer.from_batches(batches)
     agent = sac.SAC(K, OBS_DIM, ACT_DIM, -np.ones(ACT_DIM), np.ones(ACT_DIM), sac.SACConfig(hidden=128))
     result = {"device": args.device, "torch": torch.__version__,

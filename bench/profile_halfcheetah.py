@@ -29,6 +29,8 @@ import torch
 from torch.profiler import ProfilerActivity, profile, record_function
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from random_data import random_batches  # noqa: E402
+
 import bcq  # noqa: E402
 import envs  # noqa: E402
 import pipeline  # noqa: E402
@@ -73,16 +75,6 @@ def wall_per_call(step, calls: int) -> float:
     return (time.perf_counter() - start) / calls
 
 
-def random_batches(rng: np.random.Generator, k: int = K) -> list[dict[str, np.ndarray]]:
-    """K batches of random transitions of HalfCheetah's sizes (bench/update_variants.py uses it too)."""
-    return [{"obs": rng.standard_normal((BUFFER_SIZE, OBS_DIM), dtype=np.float32),
-             "actions": rng.uniform(-1, 1, (BUFFER_SIZE, ACT_DIM)).astype(np.float32),
-             "rewards": rng.standard_normal(BUFFER_SIZE, dtype=np.float32),
-             "next_obs": rng.standard_normal((BUFFER_SIZE, OBS_DIM), dtype=np.float32),
-             "terminations": np.zeros(BUFFER_SIZE, np.float32),
-             "truncations": np.zeros(BUFFER_SIZE, np.float32)} for _ in range(k)]
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path(__file__).with_name("profile_halfcheetah.json"))
@@ -92,7 +84,7 @@ def main() -> None:
     settings = pipeline.phase_settings("default", "halfcheetah")
     sac_config = sac.SACConfig(**settings["collect"])
     bcq_config = bcq.BCQConfig(**settings["extract"]["teacher"]["bcq"])
-    batches = random_batches(np.random.default_rng(0))
+    batches = random_batches(K, BUFFER_SIZE, OBS_DIM, ACT_DIM)
 
     agent = sac.SAC(K, OBS_DIM, ACT_DIM, -np.ones(ACT_DIM), np.ones(ACT_DIM), sac_config)
     buffer = sac.ReplayBuffer.from_batches(batches)

@@ -27,6 +27,8 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from random_data import random_batches  # noqa: E402
+
 import pipeline  # noqa: E402
 import sac  # noqa: E402
 
@@ -55,13 +57,6 @@ def timed(step, device: str, min_time: float, warmup: int) -> float:
                 return calls / elapsed
 
 
-def random_batch(rng: np.random.Generator) -> dict[str, np.ndarray]:
-    n = BUFFER_SIZE
-    return {"obs": rng.standard_normal((n, OBS_DIM)), "actions": rng.uniform(-1, 1, (n, ACT_DIM)),
-            "rewards": rng.standard_normal(n), "next_obs": rng.standard_normal((n, OBS_DIM)),
-            "terminations": (rng.random(n) < 0.01).astype(np.float32), "truncations": np.zeros(n)}
-
-
 def update_flops(hidden: int) -> float:
     """FLOPs of one agent's update: a linear layer costs 2*B*in*out forward and 4*B*in*out backward.
     Target: actor fwd + 2 target critics fwd; critic loss: 2 critics fwd+bwd; actor loss: actor
@@ -79,8 +74,7 @@ def matmul_gflops(device: str, min_time: float) -> float:
 def bench_cell(device: str, hidden: int, k: int, min_time: float, warmup: int, precision: str) -> dict:
     config = sac.SACConfig(hidden=hidden, batch_size=BATCH, precision=precision)
     low, high = -np.ones(ACT_DIM), np.ones(ACT_DIM)
-    rng = np.random.default_rng(0)
-    batches = [random_batch(rng) for _ in range(k)]
+    batches = random_batches(k, BUFFER_SIZE, OBS_DIM, ACT_DIM, termination_rate=0.01)
     torch.manual_seed(0)
 
     agent = sac.SAC(k, OBS_DIM, ACT_DIM, low, high, config).to(device)

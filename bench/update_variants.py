@@ -30,7 +30,8 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from profile_halfcheetah import ACT_DIM, OBS_DIM, random_batches  # noqa: E402
+from profile_halfcheetah import ACT_DIM, BUFFER_SIZE, OBS_DIM  # noqa: E402
+from random_data import random_batches  # noqa: E402
 
 import bcq  # noqa: E402
 import sac  # noqa: E402
@@ -57,7 +58,7 @@ def sac_step(k: int, device: str, precision: str = "fp32", config: sac.SACConfig
     torch.manual_seed(0)
     config = replace(config, precision=precision)
     agent = sac.SAC(k, OBS_DIM, ACT_DIM, -np.ones(ACT_DIM), np.ones(ACT_DIM), config).to(device)
-    buffer = sac.ReplayBuffer.from_batches(random_batches(np.random.default_rng(0), k), device)
+    buffer = sac.ReplayBuffer.from_batches(random_batches(k, BUFFER_SIZE, OBS_DIM, ACT_DIM), device)
     return agent, buffer, lambda: agent.update(buffer.sample(config.batch_size))
 
 
@@ -65,7 +66,7 @@ def bcq_step(k: int, device: str, precision: str = "fp32", config: bcq.BCQConfig
     torch.manual_seed(0)
     config = replace(config, precision=precision)
     agent = bcq.BCQ(k, OBS_DIM, ACT_DIM, 1.0, config).to(device)
-    sampler = bcq.BatchSampler(random_batches(np.random.default_rng(0), k), device)
+    sampler = bcq.BatchSampler(random_batches(k, BUFFER_SIZE, OBS_DIM, ACT_DIM), device)
     return lambda: agent.update(sampler.sample(config.batch_size, config, agent.generator.latent_dim))
 
 
