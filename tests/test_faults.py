@@ -308,9 +308,9 @@ def test_ctrl_c_is_one_line_that_says_how_to_go_on(tmp_path):
     # A job started in the background by a non-interactive shell (as CI may start the suite)
     # inherits SIGINT ignored, so Python would install no handler; a terminal gives the default.
     # The default collect runs for many seconds after its first checkpoint, so the interrupt lands
-    # inside the training. In one fresh-clone suite run of 2026-12-19 the first SIGINT went unseen (the
-    # smoke collect then finished with status 0 and no output; the cause was not found), so the test
-    # presses again, as a user would, if the command is still running a second later.
+    # inside the training: in one fresh-clone suite run of 2026-12-19 the smoke collect finished with
+    # status 0 and no output, likely before the signal was sent (send_signal skips a finished process).
+    # If the command still runs a second later, the test presses again, as a user would.
     process = subprocess.Popen([sys.executable, str(ROOT / "cli.py"), "collect", "point", "--preset", "default",
                                 "--out", str(tmp_path / "run"), "--checkpoint-every", "0"],
                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
@@ -323,7 +323,7 @@ def test_ctrl_c_is_one_line_that_says_how_to_go_on(tmp_path):
             process.wait(timeout=1)
             break
         except subprocess.TimeoutExpired:
-            continue
+            pass
     _, stderr = process.communicate(timeout=60)
     assert process.returncode == 130, stderr
     assert stderr.strip().splitlines() == ["interrupted: finished phases and each training's last checkpoint are "
