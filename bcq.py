@@ -14,8 +14,8 @@ the total loss is their sum, so agent k of the batched model learns exactly as a
 MDP k's batch. All noise of an update is drawn with the minibatch.
 
 ``precision="bf16"`` runs each update's forward passes under bfloat16 autocast, weights and Adam in
-float32 and the critics' outputs kept in float32: about 1.65x faster at K = 29 on a CPU with AMX, and
-slower at K = 1 (SAC 0.83x, BCQ 0.73x). The default is float32.
+float32 and the critics' outputs kept in float32. It pays on hardware with bf16 matrix units and at
+large K only (docs/precision.md in the bmrl repository). The default is float32.
 
 This file imports nothing from its project: ``python bcq.py --help`` works wherever it is copied.
 """
@@ -186,7 +186,7 @@ class BCQ(nn.Module):
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.perturbation_target.requires_grad_(False)
         self.critic_target.requires_grad_(False)
-        # fused: Adam in one kernel per optimizer (measured on SAC's update: 4% (K = 29) to 11% (K = 1) off, CPU)
+        # fused: Adam in one kernel per optimizer, not one per tensor
         self.generator_opt = torch.optim.Adam(self.generator.parameters(), lr=config.lr, fused=True)
         self.perturbation_opt = torch.optim.Adam(self.perturbation.parameters(), lr=config.lr, fused=True)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=config.lr, fused=True)

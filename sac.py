@@ -16,8 +16,8 @@ test check agent k of the batched model against a lone agent, and keeps the upda
 synchronisation.
 
 ``precision="bf16"`` runs each update's forward passes under bfloat16 autocast, weights and Adam in
-float32 and the critics' outputs kept in float32: about 1.65x faster at K = 29 on a CPU with AMX, and
-slower at K = 1 (SAC 0.83x, BCQ 0.73x). The default is float32.
+float32 and the critics' outputs kept in float32. It pays on hardware with bf16 matrix units and at
+large K only (docs/precision.md in the bmrl repository). The default is float32.
 
 This file imports nothing from its project; ``python sac.py --help`` works wherever it is copied.
 Env ids of a module that registers them on import work as ``"module:namespace/Id-v0"``.
@@ -169,7 +169,7 @@ class SAC(nn.Module):
         self.critic_target.requires_grad_(False)
         self.log_alpha = nn.Parameter(torch.zeros(k, 1, 1))
         self.target_entropy = -config.target_entropy_scale * act_dim
-        # fused: Adam in one kernel per optimizer, 4% (K = 29) to 11% (K = 1) off a SAC update on a CPU
+        # fused: Adam in one kernel per optimizer, not one per tensor
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=config.policy_lr, fused=True)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=config.q_lr, fused=True)
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=config.alpha_lr, fused=True)

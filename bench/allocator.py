@@ -39,9 +39,10 @@ import distill_throughput  # noqa: E402
 import short_run  # noqa: E402
 import update_variants  # noqa: E402
 
-import cluster  # noqa: E402
-import pipeline  # noqa: E402
 import tiMe  # noqa: E402
+from bmrl import cluster, phases  # noqa: E402
+from bmrl.progress import PrintProgress  # noqa: E402
+from bmrl.run import machine  # noqa: E402
 
 SIDES = ("default", "kept")
 UPDATES = ("sac_k29", "bcq_k29", "sac_k1", "bcq_k1", "distill_k29")
@@ -84,8 +85,8 @@ def distill_update(updates: int = 400, every: int = 100) -> dict:
 def end_to_end(side: str, mdps: int, steps: int, updates: int, distill_updates: int) -> dict:
     run = short_run.prepare("halfcheetah", mdps, f"bench-allocator-{side}", steps, updates, 2000, distill_updates)
     out = run.path
-    progress = pipeline.PrintProgress(lambda line: None)
-    for phase in (pipeline.collect, pipeline.extract, pipeline.distill):
+    progress = PrintProgress(lambda line: None)
+    for phase in (phases.collect, phases.extract, phases.distill):
         phase(run, progress)
     files = sorted(p for p in out.rglob("*.safetensors") if "checkpoints" not in p.parts)
     files += sorted(out.glob("buffers/*.npz"))
@@ -143,7 +144,7 @@ def main() -> None:
     for name, sides in summary.items():
         plain, kept = sides["default"]["ms_median"], sides["kept"]["ms_median"]
         print(f"{name:12s} default {plain:7.1f} ms  kept {kept:7.1f} ms  ({plain / kept:.2f}x)")
-    result = {"date": datetime.datetime.now().isoformat(timespec="seconds"), "machine": pipeline.machine("cpu"),
+    result = {"date": datetime.datetime.now().isoformat(timespec="seconds"), "machine": machine("cpu"),
               "cpu_threads": torch.get_num_threads(), "torch": torch.__version__, "per_update": summary}
     if not args.skip_end_to_end:
         runs = {side: in_child(side, "end_to_end", args) for side in SIDES}

@@ -21,9 +21,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import envs  # noqa: E402, F401  (registers the bmrl/ envs)
-import pipeline  # noqa: E402
-import report  # noqa: E402
 import tiMe  # noqa: E402
+from bmrl import evaluation, report  # noqa: E402
+from bmrl.run import Run  # noqa: E402
 
 
 def main() -> None:
@@ -33,7 +33,7 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=2)
     args = parser.parse_args()
     for path in args.runs:
-        run = pipeline.Run.open(path, "cpu")
+        run = Run.open(path, "cpu")
         config, tasks, seed = run.config, run.config["train_tasks"], run.seed("evaluate")
         model = run.model()
         means: dict[str, dict[float, float]] = {}
@@ -44,8 +44,8 @@ def main() -> None:
         random = [means["random"][t] for t in tasks]
         for n in args.candidates:
             model.config.act_candidates = n
-            result = tiMe.run_episodes(tiMe.ZeroShotAgent(model, len(tasks), seed), config["env_id"],
-                                       [{config["parameter"]: t} for t in tasks], args.episodes, seed)
+            result = evaluation.run_episodes(tiMe.ZeroShotAgent(model, len(tasks), seed), config["env_id"],
+                                             [{config["parameter"]: t} for t in tasks], args.episodes, seed)
             returns = result["returns"].mean(1)
             scores = [report.normalized_score(r, low, high) for r, low, high in zip(returns, random, teacher)]
             failed, rest = report.failure_split(list(returns), random, teacher)

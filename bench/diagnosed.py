@@ -1,8 +1,8 @@
 """A finished run's tiMe beside its diagnosis, for the bench scripts that roll tiMe out on the train
 tasks and score it against the teachers there.
 
-Not a script: ``bench/test_context.py``, ``bench/embedding_curve.py``, ``bench/identification.py``
-and ``bench/teachers_against.py`` import it.
+Not a script: ``bench/test_context.py``, ``bench/identification.py`` and ``bench/teachers_against.py``
+import it.
 """
 
 from __future__ import annotations
@@ -16,15 +16,15 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import envs  # noqa: E402, F401  (registers the bmrl/ envs)
-import pipeline  # noqa: E402
 import tiMe  # noqa: E402
+from bmrl.run import Run  # noqa: E402
 
 
 @dataclass
 class Diagnosed:
     """A run, the tiMe model to roll out, and each row of its eval/diagnosis.json: returns per train task."""
 
-    run: pipeline.Run
+    run: Run
     model: tiMe.TiMe
     rows: dict[str, np.ndarray]
 
@@ -57,6 +57,6 @@ def diagnosis_rows(path: Path) -> dict[str, np.ndarray]:
 
 def open_diagnosed(path: Path, model_file: Path | None = None) -> Diagnosed:
     """The run at ``path`` on the CPU, with its own tiMe or the one in ``model_file``."""
-    run = pipeline.Run.open(path, "cpu")
+    run = Run.open(path, "cpu")
     model = tiMe.load_model(model_file) if model_file else run.model()
     return Diagnosed(run, model, diagnosis_rows(path))

@@ -2,7 +2,7 @@
 
 For each recipe (overrides of the run's ``distill`` settings), from the same seed: the distillation
 on the train part of what the run's teachers learnt from (``Run.teacher_batches``), the fidelity on
-the held-out part (``tiMe.fidelity``) and the diagnosis on the train tasks (``pipeline.diagnosis``:
+the held-out part (``diagnostics.fidelity``) and the diagnosis on the train tasks (``diagnostics.diagnosis``:
 the teacher, tiMe with parts swapped for the teacher's, tiMe as tested). Nothing here looks at a test
 task: recipes are chosen on the train tasks. The run folder is read, never written.
 
@@ -26,9 +26,11 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import pipeline  # noqa: E402
 import sac  # noqa: E402
 import tiMe  # noqa: E402
+from bmrl import diagnostics  # noqa: E402
+from bmrl.progress import PrintProgress  # noqa: E402
+from bmrl.run import Run  # noqa: E402
 
 HEADLINE = ("q_agreement", "q_regret", "q_ranking_error", "generator_error", "generator_teacher_to_average",
             "generator_spread", "generator_teacher_spread", "perturbation_error", "perturbation_size")
@@ -43,7 +45,7 @@ def main() -> None:
     parser.add_argument("--save", type=Path, default=None,
                         help="folder to keep each recipe's model and diagnosis in (NAME.safetensors, NAME.json)")
     args = parser.parse_args()
-    run = pipeline.Run.open(args.run, "cpu")
+    run = Run.open(args.run, "cpu")
     batches = run.teacher_batches()
     _, _, max_action = run.spaces()
     teachers = run.weights("teachers", "teachers/teachers.safetensors", tiMe.load_teachers, run.config["mdps"])
@@ -51,15 +53,15 @@ def main() -> None:
     for name, overrides in args.recipe:
         config = replace(base, **json.loads(overrides))
         seed = run.seed("distill")
-        train, held_out = tiMe.split_holdout(batches, config.holdout_fraction, seed)
+        train, held_out = diagnostics.split_holdout(batches, config.holdout_fraction, seed)
         start = time.perf_counter()
         curve: list[dict] = []
         model = tiMe.train(train, teachers, max_action, config, seed, "cpu",
                            lambda update, info, curve=curve: curve.append({"update": update, **info}))
         wall = time.perf_counter() - start
-        kept = tiMe.fidelity(model, teachers, held_out, train, run.config["train_tasks"], seed)
-        diagnosis = pipeline.diagnosis(run, model, teachers, train, held_out, pipeline.PrintProgress(lambda _: None),
-                                       args.episodes)
+        kept = diagnostics.fidelity(model, teachers, held_out, train, run.config["train_tasks"], seed)
+        diagnosis = diagnostics.diagnosis(run, model, teachers, train, held_out, PrintProgress(lambda _: None),
+                                          args.episodes)
         result = {"recipe": name, "overrides": json.loads(overrides), "run": str(args.run),
                   "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="minutes"),
                   "threads": torch.get_num_threads(), "distill_s": round(wall, 1),

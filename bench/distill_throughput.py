@@ -42,9 +42,10 @@ sys.path.insert(0, str(ROOT))
 import random_data  # noqa: E402
 
 import bcq  # noqa: E402
-import pipeline  # noqa: E402
 import sac  # noqa: E402
 import tiMe  # noqa: E402
+from bmrl.presets import phase_settings  # noqa: E402
+from bmrl.run import machine  # noqa: E402
 
 MATMULS = ("aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm")
 SIZES = {"point": dict(k=3, n=5_000, obs=2, act=2), "halfcheetah": dict(k=29, n=60_000, obs=17, act=6)}
@@ -69,7 +70,7 @@ def random_batches(size: dict) -> list[dict[str, np.ndarray]]:
 def teachers_and_config(family: str, module, precision: str, comparable: bool = True):
     """Random teachers and the default preset's distillation settings; ``comparable`` turns off what
     the baseline revision cannot do (the ranking loss), so both sides do the same arithmetic."""
-    settings = pipeline.phase_settings("default", family)
+    settings = phase_settings("default", family)
     size = SIZES[family]
     torch.manual_seed(0)
     teacher = settings["extract"]["teacher"]
@@ -184,7 +185,7 @@ def main() -> None:
     parser.add_argument("--out", default=None, help="JSON file for the figures")
     args = parser.parse_args()
     result = {"date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="minutes"),
-              "machine": pipeline.machine("cpu"), "threads": torch.get_num_threads(),
+              "machine": machine("cpu"), "threads": torch.get_num_threads(),
               "torch": torch.__version__, "baseline": args.baseline, "families": {}}
     baseline = None if args.profile_only else baseline_module(args.baseline)
     for family in args.families:

@@ -2,7 +2,7 @@
 oracle, and Ray's own start-up, on a fixed short budget.
 
     python bench/groups.py [--family halfcheetah] [--mdps 8] [--groups 2] [--steps 3000] [--updates 1000] \
-        [--oversubscribed] [--out bench/groups_cpu.json]
+        [--oversubscribed] [--out bench/results/groups_cpu.json]
 
 Two fresh run folders (runs/bench-groups-*) of the default preset with the collect (and oracle)
 budget cut to ``--steps`` env steps per MDP and the teachers and merged baselines to ``--updates``.
@@ -33,8 +33,9 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 import short_run  # noqa: E402
 
-import cluster  # noqa: E402
-import pipeline  # noqa: E402
+from bmrl import cluster, phases  # noqa: E402
+from bmrl.progress import PrintProgress  # noqa: E402
+from bmrl.run import Run, machine  # noqa: E402
 
 
 def ray_start_up() -> dict:
@@ -45,21 +46,21 @@ def ray_start_up() -> dict:
 
     @ray.remote(num_cpus=1)
     def first_task() -> int:
-        import pipeline  # noqa: F401  (torch, gymnasium, MuJoCo and the project, as a group's task needs)
+        import bmrl.phases  # noqa: F401  (torch, gymnasium, MuJoCo and the project, as a group's task needs)
         return 1
 
     ray.get(first_task.remote())
     return {"ray_init_s": round(started - start, 2), "first_task_s": round(time.perf_counter() - started, 2)}
 
 
-def prepared(args, groups: int, name: str = "") -> pipeline.Run:
+def prepared(args, groups: int, name: str = "") -> Run:
     return short_run.prepare(args.family, args.mdps, f"bench-groups-{args.family}-g{groups}{name}", args.steps,
                              args.updates, 1000, groups=groups)
 
 
-def timed(run: pipeline.Run) -> dict:
-    progress = pipeline.PrintProgress(lambda line: None)
-    for phase in (pipeline.collect, pipeline.extract, pipeline.oracle):
+def timed(run: Run) -> dict:
+    progress = PrintProgress(lambda line: None)
+    for phase in (phases.collect, phases.extract, phases.oracle):
         phase(run, progress)
     return {name: mark["wall_s"] for name, mark in run.done().items()}
 
@@ -72,10 +73,10 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=3000)
     parser.add_argument("--updates", type=int, default=1000)
     parser.add_argument("--oversubscribed", action="store_true")
-    parser.add_argument("--out", type=Path, default=ROOT / "bench" / "groups_cpu.json")
+    parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "groups_cpu.json")
     args = parser.parse_args()
     threads = torch.get_num_threads()
-    result = {"machine": f"{pipeline.machine('cpu')}, {threads} threads",
+    result = {"machine": f"{machine('cpu')}, {threads} threads",
               "date": datetime.now().isoformat(timespec="seconds"), "command": " ".join(sys.argv),
               "family": args.family, "mdps": args.mdps, "steps": args.steps, "updates": args.updates}
     one = prepared(args, 1)  # before Ray starts: its daemons take some CPU

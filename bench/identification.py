@@ -42,6 +42,7 @@ import torch
 from diagnosed import open_diagnosed  # first: it puts the repo root on sys.path
 
 import tiMe
+from bmrl import diagnostics, evaluation
 
 STEPS = (1, 3, 10, 30, 100, 199)
 
@@ -68,7 +69,7 @@ class RecordingAgent(tiMe.ZeroShotAgent):
         self.first_over |= np.asarray(episode_over)
 
 
-class GivenAfter(tiMe.PartSwapAgent):
+class GivenAfter(diagnostics.PartSwapAgent):
     """For the first ``steps`` steps of every episode one way of acting, then another: ``first`` and
     ``then`` each "tested" (tiMe on the episode's context), "given" (tiMe on the given embedding) or
     "teacher" (the MDP's own teacher). The context grows from every step's transition either way."""
@@ -112,15 +113,16 @@ def main() -> None:
         diagnosed = open_diagnosed(path, args.model)
         run, model = diagnosed.run, diagnosed.model
         teachers = run.weights("teachers", "teachers/teachers.safetensors", tiMe.load_teachers, run.config["mdps"])
-        train, _ = tiMe.split_holdout(run.teacher_batches(), model.config.holdout_fraction, run.seed("distill"))
+        train, _ = diagnostics.split_holdout(run.teacher_batches(), model.config.holdout_fraction, run.seed("distill"))
         seed, config = run.seed("diagnose"), run.config
-        own = tiMe.buffer_embeddings(model, train, seed=seed)
+        own = diagnostics.buffer_embeddings(model, train, seed=seed)
         k = len(own)
         env_kwargs = diagnosed.env_kwargs
         name = args.model or path
 
         recording = RecordingAgent(model, k, seed)
-        returns = tiMe.run_episodes(recording, config["env_id"], env_kwargs, args.episodes, seed)["returns"].mean(1)
+        returns = evaluation.run_episodes(recording, config["env_id"], env_kwargs, args.episodes, seed)["returns"]
+        returns = returns.mean(1)
         print(f"{name}: tiMe as tested, train return {returns.mean():.1f}, "
               f"vs teacher {np.nanmean(diagnosed.vs_teacher(returns)):.2f}", flush=True)
         spacing = (own[1:] - own[:-1]).norm(dim=1).mean()
@@ -154,7 +156,8 @@ def main() -> None:
                           f"the teacher, as tested after {t}": (own, t, "teacher", "tested")}
         for label, (embedding, steps, first, then) in handovers.items():
             agent = GivenAfter(model, teachers, embedding, steps, seed, first, then)
-            returns = tiMe.run_episodes(agent, config["env_id"], env_kwargs, args.episodes, seed)["returns"].mean(1)
+            returns = evaluation.run_episodes(agent, config["env_id"], env_kwargs, args.episodes, seed)["returns"]
+            returns = returns.mean(1)
             print(f"   {label:<34} train return {returns.mean():8.1f}  "
                   f"vs teacher {np.nanmean(diagnosed.vs_teacher(returns)):5.2f}", flush=True)
 

@@ -2,7 +2,7 @@
 ``--kill-after`` seconds, then the same command again, which goes on from its last checkpoint.
 
     python bench/kill_resume.py hopper --preset default --kill-after 240 --checkpoint-every 60 \
-        [--mdps N] [--watch 60] [--out bench/kill_resume_hopper.json]
+        [--mdps N] [--watch 60] [--out bench/results/kill_resume_hopper.json]
 
 Lost work is the time between the checkpoint the resumed command goes on from (its file's mtime)
 and the kill: that much training is done again. The resumed command is watched for ``--watch``

@@ -11,7 +11,7 @@ Times, on random data of HalfCheetah's sizes (obs 17, act 6) and K = 29 tasks:
 Wall times come from plain timed loops; the split comes from a separate profiled loop (the profiler
 adds overhead to every op, so only its fractions are used). Run from the repo root:
 
-    python bench/profile_halfcheetah.py [--out bench/profile_halfcheetah.json]
+    python bench/profile_halfcheetah.py [--out bench/results/profile_halfcheetah.json]
 """
 
 from __future__ import annotations
@@ -33,8 +33,9 @@ from random_data import random_batches  # noqa: E402
 
 import bcq  # noqa: E402
 import envs  # noqa: E402
-import pipeline  # noqa: E402
 import sac  # noqa: E402
+from bmrl.presets import phase_settings  # noqa: E402
+from bmrl.run import machine  # noqa: E402
 
 K, OBS_DIM, ACT_DIM, BUFFER_SIZE = 29, 17, 6, 10_000
 
@@ -77,11 +78,11 @@ def wall_per_call(step, calls: int) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, default=Path(__file__).with_name("profile_halfcheetah.json"))
+    parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "profile_halfcheetah.json")
     parser.add_argument("--calls", type=int, default=100)
     args = parser.parse_args()
     torch.manual_seed(0)
-    settings = pipeline.phase_settings("default", "halfcheetah")
+    settings = phase_settings("default", "halfcheetah")
     sac_config = sac.SACConfig(**settings["collect"])
     bcq_config = bcq.BCQConfig(**settings["extract"]["teacher"]["bcq"])
     batches = random_batches(K, BUFFER_SIZE, OBS_DIM, ACT_DIM)
@@ -117,7 +118,7 @@ def main() -> None:
 
     updates_per_run = int((sac_config.total_steps - sac_config.learning_starts) * sac_config.update_ratio)
     result = {
-        "date": datetime.date.today().isoformat(), "machine": pipeline.machine("cpu"),
+        "date": datetime.date.today().isoformat(), "machine": machine("cpu"),
         "threads": torch.get_num_threads(), "torch": torch.__version__, "k": K,
         "sac": {"hidden": sac_config.hidden, "batch": sac_config.batch_size,
                 "update_s": wall_per_call(sac_step, args.calls), "split": split(sac_step, args.calls // 2)},

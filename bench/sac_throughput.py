@@ -29,8 +29,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from random_data import random_batches  # noqa: E402
 
-import pipeline  # noqa: E402
 import sac  # noqa: E402
+from bmrl.run import machine  # noqa: E402
 
 OBS_DIM, ACT_DIM, BATCH, BUFFER_SIZE = 17, 6, 256, 10_000
 WIDTHS, KS = (256, 128, 64), (1, 16, 29)
@@ -109,7 +109,7 @@ def main() -> None:
     min_time, warmup = (0.3, 2) if args.quick else (3.0, 5)
 
     info = {"date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-            "torch": torch.__version__, "threads": torch.get_num_threads(), "machine": pipeline.machine("cpu"),
+            "torch": torch.__version__, "threads": torch.get_num_threads(), "machine": machine("cpu"),
             "device_name": torch.cuda.get_device_name() if args.device.startswith("cuda") else "cpu",
             "batch": BATCH, "obs_dim": OBS_DIM, "act_dim": ACT_DIM, "min_time_s": min_time,
             "loadavg_1min_start": os.getloadavg()[0]}  # another busy process spoils CPU timings

@@ -12,18 +12,18 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import pipeline  # noqa: E402
+from bmrl.run import Run  # noqa: E402
 
 
 def prepare(family: str, mdps: int, name: str, steps: int, updates: int, learning_starts: int,
-            distill_updates: int | None = None, groups: int = 1) -> pipeline.Run:
+            distill_updates: int | None = None, groups: int = 1) -> Run:
     """A fresh runs/NAME of ``family``'s default preset at seed 0: ``steps`` env steps per MDP in
     collect (and the oracle), the first ``min(learning_starts, steps // 2)`` of them random, one
     evaluation at the end; ``updates`` for the teachers and the merged baselines; ``distill_updates``
     for tiMe where given."""
     out = ROOT / "runs" / name
     shutil.rmtree(out, ignore_errors=True)
-    run = pipeline.Run.prepare(family, mdps, "default", 0, "cpu", out, groups=groups)
+    run = Run.prepare(family, mdps, "default", 0, "cpu", out, groups=groups)
     phases = run.config["phases"]
     phases["collect"].update(total_steps=steps, learning_starts=min(learning_starts, steps // 2), eval_every=steps)
     teacher = phases["extract"]["teacher"]

@@ -2,7 +2,7 @@
 toy, halfcheetah with 4 MDPs and the thermostat, each in a fresh temporary folder, timed from the
 command's start (Python and torch start-up included) and as the sum of its phases (phases.json).
 
-    python bench/smoke_times.py [--out bench/smoke_times.json]
+    python bench/smoke_times.py [--out bench/results/smoke_times.json]
 
 Run it on an idle machine: it measures the CPU, and two torch processes on two cores slow each
 other down many times over.

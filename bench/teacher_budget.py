@@ -29,14 +29,15 @@ from safetensors.torch import load_file
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import bcq  # noqa: E402
-import pipeline  # noqa: E402
 import tiMe  # noqa: E402
+from bmrl import evaluation  # noqa: E402
+from bmrl.run import Run, machine  # noqa: E402
 
 CHECKPOINT = "checkpoints/extract-teachers.safetensors"
 
 
 def checkpoint_info(path: Path) -> dict:
-    """The JSON state of a training checkpoint as ``pipeline.Checkpoints`` writes it (its update
+    """The JSON state of a training checkpoint as ``bmrl.run.Checkpoints`` writes it (its update
     count among it), read from the file's header alone."""
     with safe_open(str(path), framework="pt") as f:
         return json.loads(f.metadata()["state"])
@@ -60,7 +61,7 @@ def watch(run: Path, out: Path) -> None:
         time.sleep(20)
 
 
-def checkpoint_teachers(run: pipeline.Run, path: Path) -> tuple[int, tiMe.Teachers]:
+def checkpoint_teachers(run: Run, path: Path) -> tuple[int, tiMe.Teachers]:
     """The teachers held by a training checkpoint of the run's extract phase, and their update count.
     (Restoring also sets torch's random state; every rollout below seeds its own.)"""
     obs_dim, act_dim, max_action = run.spaces()
@@ -82,23 +83,23 @@ def main() -> None:
     if args.watch:
         watch(args.run, args.watch)
         return
-    run = pipeline.Run.open(args.run, "cpu")
+    run = Run.open(args.run, "cpu")
     config, seed = run.config, run.seed("diagnose")
-    episodes = pipeline.checked_episodes(args.episodes, config)
+    episodes = evaluation.checked_episodes(args.episodes, config)
     env_kwargs = [{config["parameter"]: t} for t in config["train_tasks"]]
     rows = list(range(config["mdps"]))
     _, act_dim, max_action = run.spaces()
 
     def rollout(policy) -> dict:
         start = time.perf_counter()
-        got = tiMe.run_episodes(policy, config["env_id"], env_kwargs, episodes, seed)
+        got = evaluation.run_episodes(policy, config["env_id"], env_kwargs, episodes, seed)
         return {"returns": got["returns"].mean(1), "velocity": float(got["mean_velocity"].mean()),
                 "rollout_s": time.perf_counter() - start}
 
-    random = rollout(pipeline.random_policy(np.random.default_rng(seed), max_action, act_dim))
+    random = rollout(evaluation.random_policy(np.random.default_rng(seed), max_action, act_dim))
     teachers = dict(checkpoint_teachers(run, path) for path in args.checkpoints)
     teachers[config["phases"]["extract"]["teacher"]["bcq"]["updates"]] = run.teachers()
-    scored = {update: rollout(tiMe.MemorylessPolicy(lambda o, t=t: t.act(o, rows)))
+    scored = {update: rollout(evaluation.MemorylessPolicy(lambda o, t=t: t.act(o, rows)))
               for update, t in sorted(teachers.items())}
     final = scored[max(scored)]["returns"]
     gap = np.where(final - random["returns"] > 1e-9, final - random["returns"], np.nan)
@@ -112,7 +113,7 @@ def main() -> None:
               f"below half {np.sum(share < 0.5):2d} of {len(share)}  velocity {got['velocity']:.2f}")
     print(f"random: return {random['returns'].mean():.1f}")
     if args.out:
-        result = {"run": str(args.run), "machine": pipeline.machine("cpu"), "threads": torch.get_num_threads(),
+        result = {"run": str(args.run), "machine": machine("cpu"), "threads": torch.get_num_threads(),
                   "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="minutes"),
                   "episodes": episodes, "seed": seed, "random_return": float(random["returns"].mean()),
                   "rows": table}

@@ -25,8 +25,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import bcq  # noqa: E402
-import pipeline  # noqa: E402
-import report  # noqa: E402
+from bmrl import report  # noqa: E402
+from bmrl.run import Run, recent  # noqa: E402
 
 
 def main() -> None:
@@ -37,7 +37,7 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=2)
     parser.add_argument("--out", type=Path, default=None, help="JSON lines file to append the result to")
     args = parser.parse_args()
-    run = pipeline.Run.open(args.run, "cpu")
+    run = Run.open(args.run, "cpu")
     config = run.config
     batches = run.buffers()
     _, _, max_action = run.spaces()
@@ -46,10 +46,10 @@ def main() -> None:
     env_kwargs = [{config["parameter"]: t} for t in tasks]
     seed = run.seed("teachers")
     chosen = [batches[k] for k in args.tasks]
-    recent = [pipeline.recent(b, args.recent) for b in chosen]
+    later = [recent(b, args.recent) for b in chosen]
     result = {"run": str(args.run), "date": datetime.date.today().isoformat(), "threads": torch.get_num_threads(),
               "tasks": tasks, "recent": args.recent, "episodes": args.episodes}
-    for name, data in (("whole buffer", chosen), (f"last {args.recent:g}", recent)):
+    for name, data in (("whole buffer", chosen), (f"last {args.recent:g}", later)):
         start = time.perf_counter()
         agent = bcq.train(data, max_action, settings, seed)
         returns = bcq.evaluate(agent, config["env_id"], env_kwargs, args.episodes, run.seed("evaluate"))

@@ -21,7 +21,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import bcq  # noqa: E402
-import pipeline  # noqa: E402
+from bmrl.run import Run  # noqa: E402
 
 
 def updates_per_second(sampler: bcq.BatchSampler, config: bcq.BCQConfig, obs_dim: int, act_dim: int,
@@ -43,7 +43,7 @@ def main() -> None:
     parser.add_argument("--updates", type=int, default=1000)
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args()
-    run = pipeline.Run.open(args.run, "cpu")
+    run = Run.open(args.run, "cpu")
     config = run.config
     teacher = config["phases"]["extract"]["teacher"]
     if teacher["kind"] != "bcq":

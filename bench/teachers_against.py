@@ -19,7 +19,7 @@ import torch
 from diagnosed import diagnosis_rows  # first: it puts the repo root on sys.path and registers the envs
 
 import bcq
-import cluster
+from bmrl import cluster
 
 
 def main() -> None:

@@ -12,8 +12,9 @@ tasks: nothing here looks at a test task. Reads the run folders, writes nothing.
 With ``--held``, one more row acts on the whole episode but holds each embedding until the episode's
 transitions have doubled (renewed after 1, 2, 4, 8, ... of them). On halfcheetah-29 a fixed
 neighbour's embedding costs tiMe nothing, but one that moves to a neighbour's and back at every step
-costs it (``bench/embedding_curve.py --moving``), so fewer, better-founded moves may keep more of
-the episode's start.
+costs it (``bench/embedding_curve.py --moving`` of commit eae6090, a script deleted since; archive:
+"Does an embedding that moves cost by moving?"), so fewer, better-founded moves may keep more of the
+episode's start.
 
     python bench/test_context.py RUN... [--model FILE] [--seeds S...] [--sizes N...] [--episodes 2] [--no-recent]
         [--held]
@@ -29,6 +30,7 @@ import torch
 from diagnosed import open_diagnosed  # first: it puts the repo root on sys.path
 
 import tiMe
+from bmrl import evaluation
 
 
 class HeldAgent(tiMe.ZeroShotAgent):
@@ -73,7 +75,8 @@ def main() -> None:
                                        test_context_size=size)
                 name = f"last {model.config.recent_context_size}" if context == "recent" else context
                 agent = (HeldAgent if context == "held" else tiMe.ZeroShotAgent)(model, len(env_kwargs), seed)
-                returns = tiMe.run_episodes(agent, config["env_id"], env_kwargs, args.episodes, seed)["returns"].mean(1)
+                returns = evaluation.run_episodes(agent, config["env_id"], env_kwargs, args.episodes, seed)["returns"]
+                returns = returns.mean(1)
                 print(f"{args.model or path} seed {seed} context {name:<8} {diagnosed.score(returns)}", flush=True)
 
 

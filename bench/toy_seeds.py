@@ -3,7 +3,7 @@ table of tiMe's and Batch SAC's normalized scores (reference: the oracle, SAC tr
 on that MDP with the collect budget), Batch SAC's value estimate against its actual discounted
 return, and the wall time of every phase.
 
-    python bench/toy_seeds.py --seeds 0 1 2 [--preset default] [--out bench/toy_seeds.json]
+    python bench/toy_seeds.py --seeds 0 1 2 [--preset default] [--out bench/results/toy_seeds.json]
 
 Runs go to runs/bench-point-<preset>-s<seed>/ and are resumed if already there; a run evaluated
 before the oracle existed gets it with `bmrl evaluate RUN --oracle`.
@@ -23,7 +23,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import report  # noqa: E402
+from bmrl import report  # noqa: E402
 
 
 def main() -> None:

@@ -28,7 +28,7 @@ def invoke(*args):
 def one_thread():
     """One torch thread for a run that the Ray engine's is compared with, and for the Ray run itself (a
     task runs at the driver's count): two tasks of two threads each on two cores slow each other
-    down 3.8-5.4x (BENCHMARKS.md, "Groups of MDPs")."""
+    down (docs/cluster.md)."""
     before = torch.get_num_threads()
     torch.set_num_threads(1)
     try:

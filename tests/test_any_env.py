@@ -6,8 +6,10 @@ import numpy as np
 import pytest
 from helpers import assert_bad_input, invoke
 
-import pipeline
 import sac
+from bmrl.families import env_family, quarter_points
+from bmrl.presets import PRESETS
+from bmrl.run import PHASE_NAMES
 
 DRIFT = ("--env-id", "user_env:Drift-v0", "--task-kwarg", "drift")
 
@@ -26,7 +28,7 @@ def test_a_user_env_runs_end_to_end(drift_run):
     assert config["train_tasks"] == [-0.1, 0.0, 0.1] and config["test_tasks"] == [0.05]
     assert config["family_spec"]["episode_length"] == 20
     assert config["family_spec"]["low"] == -0.1 and config["family_spec"]["high"] == 0.1
-    smoke = pipeline.PRESETS["smoke"]["thermostat"]  # the budgets of a family from any env
+    smoke = PRESETS["smoke"]["thermostat"]  # the budgets of a family from any env
     assert config["phases"]["collect"]["total_steps"] == smoke["collect"]["total_steps"]
     for k, task in enumerate(config["train_tasks"]):
         batch = sac.load_batch(drift_run / "buffers" / f"task_{k:02d}.npz")
@@ -37,7 +39,7 @@ def test_a_user_env_runs_end_to_end(drift_run):
     results = json.loads((drift_run / "eval" / "results.json").read_text())
     splits = {record["task"]: record["split"] for record in results if record["method"] == "tiMe"}
     assert splits[0.05] == "test" and splits[-0.1] == "train" and splits[-0.05] == "sweep"
-    assert set(json.loads((drift_run / "phases.json").read_text())) == set(pipeline.PHASE_NAMES)
+    assert set(json.loads((drift_run / "phases.json").read_text())) == set(PHASE_NAMES)
 
 
 def test_a_user_env_run_resumes_and_its_folder_opens_as_any_other(drift_run):
@@ -54,10 +56,10 @@ def test_a_user_env_run_resumes_and_its_folder_opens_as_any_other(drift_run):
 
 
 def test_default_test_tasks_lie_between_train_tasks():
-    assert pipeline.quarter_points([0.0, 1.0, 2.0, 3.0, 4.0]) == (0.25, 2.25, 3.25)
-    assert pipeline.quarter_points([1.0, 0.0]) == (0.25,)
-    assert pipeline.quarter_points([2.0]) == (2.0,)
-    fam = pipeline.env_family("user_env:Drift-v0", "drift", [0.0, 0.2, 0.4, 0.6], None)
+    assert quarter_points([0.0, 1.0, 2.0, 3.0, 4.0]) == (0.25, 2.25, 3.25)
+    assert quarter_points([1.0, 0.0]) == (0.25,)
+    assert quarter_points([2.0]) == (2.0,)
+    fam = env_family("user_env:Drift-v0", "drift", [0.0, 0.2, 0.4, 0.6], None)
     assert fam.test_tasks == pytest.approx((0.05, 0.25, 0.45)) and fam.default_mdps == 4
 
 

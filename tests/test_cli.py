@@ -1,22 +1,25 @@
 import ast
 import json
 import os
+import subprocess
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 from helpers import ROOT, assert_bad_input, invoke
 
+import bmrl.run
 import cli
-import pipeline
+import envs
 import sac
+from bmrl.run import resolve_precision
 
 
 def test_families_table_lists_every_family():
     result = invoke("families")
     assert result.exit_code == 0
     rows = {line.split()[0]: line for line in result.output.splitlines() if line.strip()}
-    for fam in pipeline.FAMILIES.values():
+    for fam in envs.FAMILIES.values():
         assert fam.env_id in rows[fam.name], result.output
 
 
@@ -32,7 +35,9 @@ def test_collect_writes_a_complete_run_folder(point_run):
     config = json.loads((point_run / "config.json").read_text())
     assert config["seed"] == 3 and config["mdps"] == 3 and config["device"] == "cpu"
     assert config["precision"] == "fp32" and config["phases"]["collect"]["precision"] == "fp32"
-    assert set(config["versions"]) == {"python", "torch", "gymnasium", "mujoco", "numpy"}
+    assert set(config["versions"]) == {"bmrl", "python", "torch", "gymnasium", "mujoco", "numpy"}
+    assert config["versions"]["bmrl"].split("+")[0] == subprocess.run(  # the commit of the code that ran
+        ["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
     assert config["phases"]["collect"]["total_steps"] == 600
     for k, task in enumerate([0.0, np.pi / 2, np.pi]):
         batch = sac.load_batch(point_run / "buffers" / f"task_{k:02d}.npz")
@@ -91,39 +96,47 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, point_run):
 
 
 def test_imports_run_one_way():
-    """cli -> data -> pipeline -> tiMe -> bcq, sac; cli -> report; pipeline may read results through report
-    and runs groups through cluster, which knows nothing of the rest."""
-    project = {path.stem for path in ROOT.glob("*.py")}
+    """cli -> bmrl -> tiMe -> bcq, sac: the top level holds the user's five files and bmrl/ nothing
+    they import; inside bmrl, the report and the cluster engine know nothing of the rest."""
+    assert {path.stem for path in ROOT.glob("*.py")} == {"envs", "sac", "bcq", "tiMe", "cli"}
+    package = {f"bmrl.{path.stem}" for path in (ROOT / "bmrl").glob("*.py")} - {"bmrl.__init__"}
 
     def imported(path):
-        tree = ast.parse(path.read_text())
-        names = {alias.name.split(".")[0] for node in ast.walk(tree) if isinstance(node, ast.Import)
-                 for alias in node.names}
-        names |= {node.module.split(".")[0] for node in ast.walk(tree)
-                  if isinstance(node, ast.ImportFrom) and node.module}
-        return names & project
+        names = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                names |= {alias.name for alias in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.module == "bmrl":
+                names |= {f"bmrl.{alias.name}" for alias in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.module:
+                names.add(node.module)
+        return {name.split(".")[0] if not name.startswith("bmrl.") else name for name in names} & (
+            {"envs", "sac", "bcq", "tiMe", "cli", "bmrl"} | package)
 
-    allowed = {"envs": set(), "sac": set(), "bcq": set(), "report": set(), "cluster": set(), "tiMe": {"bcq", "sac"},
-               "pipeline": {"bcq", "cluster", "envs", "report", "sac", "tiMe"}, "data": {"envs", "pipeline", "sac"},
-               "cli": {"cluster", "data", "pipeline", "report"}}
-    assert set(allowed) == project
+    algorithms = {"envs", "sac", "bcq", "tiMe"}
+    allowed = {"envs": set(), "sac": set(), "bcq": set(), "tiMe": {"bcq", "sac"}, "cli": {"envs"} | package}
     for name, may in allowed.items():
         assert imported(ROOT / f"{name}.py") <= may, name
+    for module in package:
+        assert imported(ROOT / "bmrl" / f"{module[5:]}.py") <= algorithms | package, module
+    assert imported(ROOT / "bmrl" / "report.py") == set()
+    assert imported(ROOT / "bmrl" / "cluster.py") == set()
     for script in (ROOT / "bench").glob("*.py"):
         assert "cli" not in imported(script), script.name
 
 
 def test_auto_precision_is_bf16_only_where_a_preset_asks_and_the_hardware_has_bf16_units(monkeypatch, capsys):
     for units, expected in ((True, "bf16"), (False, "fp32")):
-        monkeypatch.setattr(pipeline, "bf16_matrix_units", lambda device, units=units: units)
-        assert pipeline.resolve_precision("auto", "default", "halfcheetah", "cpu") == expected
-        assert pipeline.resolve_precision("auto", "default", "point", "cpu") == "fp32"
-        assert pipeline.resolve_precision("bf16", "default", "point", "cpu") == "bf16"  # asked for, it is taken
+        monkeypatch.setattr(bmrl.run, "bf16_matrix_units", lambda device, units=units: units)
+        monkeypatch.setattr(cli, "bf16_matrix_units", lambda device, units=units: units)
+        assert resolve_precision("auto", "default", "halfcheetah", "cpu") == expected
+        assert resolve_precision("auto", "default", "point", "cpu") == "fp32"
+        assert resolve_precision("bf16", "default", "point", "cpu") == "bf16"  # asked for, it is taken
     # a bf16 run on a CPU without the units (begun elsewhere, or asked for) says what it will cost
     run = SimpleNamespace(path=ROOT / "runs" / "x", config={"mdps": 4, "preset": "default", "device": "cpu",
                                                             "precision": "bf16"})
     cli.announce(run)
     assert "no bf16 units" in capsys.readouterr().out
-    monkeypatch.setattr(pipeline, "bf16_matrix_units", lambda device: True)
+    monkeypatch.setattr(cli, "bf16_matrix_units", lambda device: True)
     cli.announce(run)
     assert "warning" not in capsys.readouterr().out

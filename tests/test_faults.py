@@ -49,7 +49,7 @@ def test_a_second_writer_is_refused_and_a_killed_writer_s_lock_is_taken_over(smo
     run = copy_of(smoke_run, tmp_path)
     holder = subprocess.Popen(
         [sys.executable, "-c", "import sys; from pathlib import Path; sys.path.insert(0, sys.argv[1]); "
-         "import pipeline; pipeline.Run.open(Path(sys.argv[2]), 'cpu'); print('locked', flush=True); sys.stdin.read()",
+         "from bmrl.run import Run; Run.open(Path(sys.argv[2]), 'cpu'); print('locked', flush=True); sys.stdin.read()",
          str(ROOT), str(run)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)  # holds it until killed
     try:
         assert holder.stdout.readline().strip() == "locked"
@@ -304,27 +304,30 @@ def test_sizes_no_one_means_are_refused_before_anything_is_allocated(smoke_run, 
     assert_bad_input(invoke("extract", run), "obs claims shape (1000000000000, 2)")
 
 
-def test_ctrl_c_is_one_line_that_says_how_to_go_on(tmp_path):
-    # A job started in the background by a non-interactive shell (as CI may start the suite)
-    # inherits SIGINT ignored, so Python would install no handler; a terminal gives the default.
-    # The default collect runs for many seconds after its first checkpoint, so the interrupt lands
-    # inside the training: in one fresh-clone suite run of 2026-12-19 the smoke collect finished with
-    # status 0 and no output, likely before the signal was sent (send_signal skips a finished process).
-    # If the command still runs a second later, the test presses again, as a user would.
+INTERRUPTED = ("interrupted: finished phases and each training's last checkpoint are kept; the same command goes "
+               "on from there")
+
+
+@pytest.mark.parametrize("presses", ["once", "twice at once", "again while it stops"])
+def test_ctrl_c_is_one_line_that_says_how_to_go_on(tmp_path, presses):
+    # A job started in the background by a non-interactive shell (as CI may start the suite) inherits
+    # SIGINT ignored, so the child is given the terminal's default. The default collect trains for
+    # many seconds after its first checkpoint, so the presses land inside its training; a further
+    # press while the command stops must not change how it ends.
     process = subprocess.Popen([sys.executable, str(ROOT / "cli.py"), "collect", "point", "--preset", "default",
                                 "--out", str(tmp_path / "run"), "--checkpoint-every", "0"],
                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
-    while not (tmp_path / "run" / "checkpoints").exists() and process.poll() is None:
+    while not (tmp_path / "run" / "checkpoints").exists():
+        assert process.poll() is None, "the command ended before its first checkpoint"
         time.sleep(0.002)
-    for _ in range(5):
+    process.send_signal(signal.SIGINT)
+    if presses == "twice at once":
         process.send_signal(signal.SIGINT)
-        try:
-            process.wait(timeout=1)
-            break
-        except subprocess.TimeoutExpired:
-            pass
-    _, stderr = process.communicate(timeout=60)
-    assert process.returncode == 130, stderr
-    assert stderr.strip().splitlines() == ["interrupted: finished phases and each training's last checkpoint are "
-                                           "kept; the same command goes on from there"]
+    lines = [process.stderr.readline()]  # waits for the line the first press prints
+    if presses == "again while it stops":
+        process.send_signal(signal.SIGINT)
+    lines += process.stderr.readlines()
+    assert process.wait(timeout=120) == 130, lines
+    assert [line.strip() for line in lines if line.strip()] == [INTERRUPTED]
+    assert not list((tmp_path / "run").rglob("*.tmp"))  # nothing half-written left behind

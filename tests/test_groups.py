@@ -1,5 +1,5 @@
 """--groups and --engine: the per-MDP phases in groups of MDPs, run here one after another or as Ray
-tasks, with the same bytes either way (pipeline.py, cluster.py)."""
+tasks, with the same bytes either way (bmrl/phases.py, bmrl/cluster.py)."""
 
 import json
 import os
@@ -14,19 +14,22 @@ import torch
 from helpers import ROOT, assert_bad_input, invoke, one_thread
 
 import bcq
-import cluster
-import pipeline
 import sac
+from bmrl import cluster
+from bmrl.errors import BadInput
+from bmrl.phases import group_indices, merge_agents, select_agents
+from bmrl.presets import GROUP_SEED_STRIDE
+from bmrl.progress import PrintProgress
 
 OUTPUTS = ["buffers/task_00.npz", "buffers/task_02.npz", "curves/task_02.csv", "teachers/teachers.safetensors",
            "baselines/batch_sac.safetensors", "model/time.safetensors", "eval/results.json"]
 
 
 def test_groups_are_contiguous_and_differ_in_size_by_one_at_most():
-    assert pipeline.group_indices(5, 2) == [[0, 1, 2], [3, 4]]
-    assert pipeline.group_indices(3, 3) == [[0], [1], [2]]
-    assert pipeline.group_indices(2, 4) == [[0], [1]]  # never an empty group
-    assert pipeline.group_indices(29, 1) == [list(range(29))]
+    assert group_indices(5, 2) == [[0, 1, 2], [3, 4]]
+    assert group_indices(3, 3) == [[0], [1], [2]]
+    assert group_indices(2, 4) == [[0], [1]]  # never an empty group
+    assert group_indices(29, 1) == [list(range(29))]
 
 
 def test_merged_agents_act_as_the_groups_they_came_from():
@@ -34,7 +37,7 @@ def test_merged_agents_act_as_the_groups_they_came_from():
     bound = np.full(2, 1.5, dtype=np.float32)
     cfg = sac.SACConfig(hidden=8)
     parts = [sac.SAC(k, 4, 2, -bound, bound, cfg) for k in (2, 1)]
-    full = pipeline.merge_agents(parts)
+    full = merge_agents(parts)
     obs, actions = torch.randn(3, 5, 4), torch.rand(3, 5, 2)
     np.testing.assert_array_equal(full.critic(obs, actions).detach(),
                                   torch.cat([parts[0].critic(obs[:2], actions[:2]),
@@ -43,7 +46,7 @@ def test_merged_agents_act_as_the_groups_they_came_from():
                                   torch.cat([parts[0].actor(obs[:2])[0], parts[1].actor(obs[2:])[0]]).detach())
     np.testing.assert_array_equal(full.actor.action_scale, parts[0].actor.action_scale)  # shared by all agents
     parts = [bcq.BCQ(k, 4, 2, 1.0, bcq.BCQConfig(hidden1=8, hidden2=8, vae_hidden=8)) for k in (1, 2)]
-    full = pipeline.merge_agents(parts)
+    full = merge_agents(parts)
     np.testing.assert_array_equal(full.critic(obs, actions).detach(),
                                   torch.cat([parts[0].critic(obs[:1], actions[:1]),
                                              parts[1].critic(obs[1:], actions[1:])], 1).detach())
@@ -57,12 +60,12 @@ def test_selected_agents_act_as_the_rows_they_came_from():
     bound = np.full(2, 1.5, dtype=np.float32)
     # as many rows as the agent has, permuted: every per-agent tensor keeps its shape
     agent, rows = sac.SAC(3, 4, 2, -bound, bound, sac.SACConfig(hidden=8)), [2, 0, 1]
-    chosen = pipeline.select_agents(agent, rows)
+    chosen = select_agents(agent, rows)
     obs, actions = torch.randn(3, 5, 4), torch.rand(3, 5, 2)
     np.testing.assert_array_equal(chosen.critic(obs, actions).detach(), agent.critic(obs[[1, 2, 0]], actions[[1, 2, 0]])
                                   [:, rows].detach())
     np.testing.assert_array_equal(chosen.actor(obs)[0].detach(), agent.actor(obs[[1, 2, 0]])[0][rows].detach())
-    one = pipeline.select_agents(agent, [1])
+    one = select_agents(agent, [1])
     assert one.k == 1
     np.testing.assert_array_equal(one.critic_target(obs[1:2], actions[1:2]).detach(),
                                   agent.critic_target(obs, actions)[:, 1:2].detach())
@@ -80,7 +83,7 @@ def grouped(tmp_path_factory):
 
 def test_groups_have_seeds_of_their_own_and_leave_one_batched_file(grouped, tmp_path):
     config = json.loads((grouped / "config.json").read_text())
-    assert config["groups"] == 2 and config["group_seed_stride"] == pipeline.GROUP_SEED_STRIDE
+    assert config["groups"] == 2 and config["group_seed_stride"] == GROUP_SEED_STRIDE
     assert not (grouped / "groups").exists()  # the groups' marks and files are gone once merged
     teachers = sac.load_agent(grouped / "teachers" / "teachers.safetensors")
     assert teachers.k == 3
@@ -176,7 +179,7 @@ def test_a_local_ray_warns_when_its_tasks_ask_for_more_threads_than_there_are_co
 
     [line] = notes(2, 2.0, 1.0, 2, 2)  # two groups at two threads each on two cores
     assert line.startswith("warning: 2 Ray tasks at once with 2 torch threads each on 2 cores")
-    assert "OMP_NUM_THREADS=1" in line and "--ray-cpus 2 " in line
+    assert "OMP_NUM_THREADS=1" in line and "BMRL_RAY_CPUS=2 " in line
     assert "OMP_NUM_THREADS=2" in notes(8, 16.0, 1.0, 4, 16)[0]  # 8 at once of 4 threads on 16 cores
     assert notes(2, 2.0, 1.0, 1, 2) == []  # one thread each
     assert notes(2, 2.0, 2.0, 2, 2) == []  # each task reserves both CPUs: one at a time
@@ -185,11 +188,11 @@ def test_a_local_ray_warns_when_its_tasks_ask_for_more_threads_than_there_are_co
     assert notes(3, 2.0, 0.0, 1, 2)  # tasks that reserve no CPU all run at once
 
 
-def test_a_group_that_fails_on_ray_is_one_line_naming_it(ray_started, tmp_path):
+def test_a_group_that_fails_on_ray_is_one_line_naming_it(ray_started, tmp_path, monkeypatch):
     # the test suite's own env module is not importable in Ray's workers: every try of the task fails
+    monkeypatch.setenv("BMRL_RAY_RETRIES", "1")
     result = invoke("collect", "--env-id", "user_env:Drift-v0", "--task-kwarg", "drift", "--tasks", "0,0.1",
-                    "--preset", "smoke", "--groups", "2", "--engine", "ray", "--ray-retries", "1",
-                    "--out", tmp_path / "run")
+                    "--preset", "smoke", "--groups", "2", "--engine", "ray", "--out", tmp_path / "run")
     errors = [line for line in result.output.splitlines() if line.startswith("error:")]
     assert result.exit_code == 2 and len(errors) == 1, result.output
     assert "group" in errors[0] and "failed on Ray after 1 retries" in errors[0] and "user_env" in errors[0]
@@ -202,11 +205,11 @@ def test_a_group_that_diverges_on_ray_is_tried_once(ray_started, tmp_path):
     def diverging(progress, path):  # a local function: Ray's workers get it by value, as the test defines it
         with open(path, "a") as f:
             f.write("try\n")
-        raise pipeline.BadInput(reason)
+        raise BadInput(reason)
 
     job = cluster.Job("collect group 1/1", diverging, (str(tries),), key="collect_g00")
     with pytest.raises(cluster.ClusterError) as raised:
-        cluster.run_on_ray([job], pipeline.PrintProgress(lambda _: None), lambda *_: None,
+        cluster.run_on_ray([job], PrintProgress(lambda _: None), lambda *_: None,
                            cluster.RayOptions(max_retries=2))
     assert str(raised.value) == f"collect group 1/1 failed on Ray, not retried: {reason}"
     assert tries.read_text() == "try\n"  # not the three tries a worker's crash would get
@@ -219,13 +222,18 @@ def test_without_ray_the_engine_says_how_to_install_it(monkeypatch, tmp_path):
     assert_bad_input(invoke("collect", "point", "--preset", "smoke", "--engine", "spark", "--out", tmp_path / "r2"),
                      "unknown engine 'spark'")
     assert not (tmp_path / "r2").exists()
+    monkeypatch.setenv("BMRL_RAY_GPUS", "half")
+    assert_bad_input(invoke("collect", "point", "--preset", "smoke", "--out", tmp_path / "r3"),
+                     "BMRL_RAY_GPUS must be a number of at least 0, got 'half'")
+    assert not (tmp_path / "r3").exists()
 
 
 FREED_MEMORY_CHILD = """
 import hashlib, json, resource, statistics, sys
 import numpy as np, torch
 sys.path.insert(0, sys.argv[2])
-import cluster, sac
+import sac
+from bmrl import cluster
 if sys.argv[1] == "kept":
     assert cluster.keep_freed_memory()
 torch.manual_seed(0)

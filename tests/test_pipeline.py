@@ -8,7 +8,14 @@ import pytest
 from helpers import assert_bad_input, invoke
 
 import bcq
-import pipeline
+import envs
+import tiMe
+from bmrl import diagnostics, phases
+from bmrl.errors import BadInput
+from bmrl.evaluation import evaluate_tasks, sweep_tasks
+from bmrl.presets import SEED_OFFSETS
+from bmrl.progress import PrintProgress
+from bmrl.run import RUN_FORMAT, Run, recent
 
 
 @pytest.fixture(scope="module")
@@ -159,36 +166,33 @@ def test_oracle_curve_format_and_evaluate_oracle_on_a_run_without_one(point_with
     assert "oracle" in json.loads((out / "phases.json").read_text())
 
 
-def test_a_run_from_before_the_seed_table_resumes_and_evaluates_as_before(smoke_run, tmp_path):
+def test_a_run_folder_of_another_format_is_one_line_and_stays_as_it_was(smoke_run, tmp_path):
     config = json.loads((smoke_run / "config.json").read_text())
-    assert config["seed_offsets"] == pipeline.SEED_OFFSETS  # a new run records the table
+    assert config["seed_offsets"] == SEED_OFFSETS and config["bmrl_run"] == RUN_FORMAT  # a new run records both
     old = tmp_path / "old"
     shutil.copytree(smoke_run, old)
-    del config["seed_offsets"]  # as runs written before it
-    (old / "config.json").write_text(json.dumps(config))
-    done = json.loads((old / "phases.json").read_text())
-    del done["evaluate"]
-    (old / "phases.json").write_text(json.dumps(done))
-    result = invoke("run", "point", "--preset", "smoke", "--out", old)
-    assert result.exit_code == 0, result.output
-    assert (old / "eval" / "results.json").read_bytes() == (smoke_run / "eval" / "results.json").read_bytes()
+    (old / "config.json").write_text(json.dumps({**config, "bmrl_run": RUN_FORMAT - 1}))
+    before = {p: p.read_bytes() for p in old.rglob("*") if p.is_file() and p.name != ".lock"}
+    for command in (("run", "--out", old), ("evaluate", old), ("report", old)):
+        assert_bad_input(invoke(*command), f"is a bmrl run folder of format {RUN_FORMAT - 1}, and this bmrl reads")
+    assert {p: p.read_bytes() for p in old.rglob("*") if p.is_file() and p.name != ".lock"} == before
 
 
 def test_a_script_drives_a_phase_with_plain_progress_lines(tmp_path):
     lines = []
-    run = pipeline.Run.prepare("point", None, "smoke", 0, "cpu", tmp_path / "script")
-    pipeline.collect(run, pipeline.PrintProgress(lines.append))
+    run = Run.prepare("point", None, "smoke", 0, "cpu", tmp_path / "script")
+    phases.collect(run, PrintProgress(lines.append))
     assert any(line.startswith("collect (SAC): 600/600 ") for line in lines), lines
     assert "collect" in run.done() and (run.path / "buffers" / "task_02.npz").exists()
-    pipeline.collect(run, pipeline.PrintProgress(lines.append))
+    phases.collect(run, PrintProgress(lines.append))
     assert lines[-1] == f"collect: already done in {run.path}"
 
 
 def test_phase_1_and_the_distillation_learn_from_the_later_part_of_each_buffer(smoke_run, tmp_path, monkeypatch):
     batch = {"rewards": np.arange(10.0), "obs": np.arange(20.0).reshape(10, 2)}
-    later = pipeline.recent(batch, 0.5)
+    later = recent(batch, 0.5)
     assert later["rewards"].tolist() == [5, 6, 7, 8, 9] and later["obs"][0].tolist() == [10, 11]
-    assert pipeline.recent(batch, 1.0) is batch and len(pipeline.recent(batch, 0.01)["rewards"]) == 1
+    assert recent(batch, 1.0) is batch and len(recent(batch, 0.01)["rewards"]) == 1
     # extract hands the teachers and the merged baseline the later half of every batch
     run_path = tmp_path / "recent"
     shutil.copytree(smoke_run, run_path)
@@ -197,49 +201,50 @@ def test_phase_1_and_the_distillation_learn_from_the_later_part_of_each_buffer(s
     (run_path / "config.json").write_text(json.dumps(config))
     (run_path / "phases.json").write_text(json.dumps({"collect": {"wall_s": 1}}))
     trained_on = []  # the batch sizes of every Batch SAC trained: the toy's teachers, then the merged baseline
-    original = pipeline.train_batch_sac
-    monkeypatch.setattr(pipeline, "train_batch_sac", lambda progress, description, batches, *a, **kw: (
+    original = phases.train_batch_sac
+    monkeypatch.setattr(phases, "train_batch_sac", lambda progress, description, batches, *a, **kw: (
         trained_on.append([len(b["rewards"]) for b in batches]), original(progress, description, batches, *a, **kw))[1])
-    pipeline.extract(pipeline.Run.open(run_path, "cpu"), pipeline.PrintProgress(lambda _: None))
+    phases.extract(Run.open(run_path, "cpu"), PrintProgress(lambda _: None))
     sizes = [len(np.load(run_path / "buffers" / f"task_{k:02d}.npz")["rewards"]) for k in range(config["mdps"])]
     assert trained_on == [[round(n / 2) for n in sizes], [sum(round(n / 2) for n in sizes)]]
     # and tiMe is distilled on those same transitions, 2% of them held out to measure its fidelity
-    pipeline.distill(pipeline.Run.open(run_path, "cpu"), pipeline.PrintProgress(lambda _: None))
+    phases.distill(Run.open(run_path, "cpu"), PrintProgress(lambda _: None))
     kept = json.loads((run_path / "model" / "fidelity.json").read_text())
     assert kept["held_out_transitions"] == [round(0.02 * round(n / 2)) for n in sizes]
     assert kept["recent_fraction"] == 0.5
-    # diagnose splits them as distill did; a model distilled before that record read whole batches
+    # diagnose splits them as distill did, by distill's record, whatever config.json says since
     held_out_sizes = []
-    monkeypatch.setattr(pipeline, "diagnosis", lambda run, model, teachers, train, held_out, *a: (
+    monkeypatch.setattr(diagnostics, "diagnosis", lambda run, model, teachers, train, held_out, *a: (
         held_out_sizes.append([len(b["rewards"]) for b in held_out]), {})[1])
-    pipeline.diagnose(pipeline.Run.open(run_path, "cpu"), pipeline.PrintProgress(lambda _: None))
-    del kept["recent_fraction"]
+    phases.diagnose(Run.open(run_path, "cpu"), PrintProgress(lambda _: None))
+    config["phases"]["extract"]["recent_fraction"] = 1.0
+    (run_path / "config.json").write_text(json.dumps(config))
+    phases.diagnose(Run.open(run_path, "cpu"), PrintProgress(lambda _: None), again=True)
+    assert held_out_sizes == [kept["held_out_transitions"]] * 2
+    del kept["recent_fraction"]  # a record that lacks it is refused, not guessed at
     (run_path / "model" / "fidelity.json").write_text(json.dumps(kept))
-    done = json.loads((run_path / "phases.json").read_text())
-    del done["diagnose"]
-    (run_path / "phases.json").write_text(json.dumps(done))
-    pipeline.diagnose(pipeline.Run.open(run_path, "cpu"), pipeline.PrintProgress(lambda _: None))
-    assert held_out_sizes == [kept["held_out_transitions"], [round(0.02 * n) for n in sizes]]
+    with pytest.raises(BadInput, match="fidelity.json is missing or damaged"):
+        phases.diagnose(Run.open(run_path, "cpu"), PrintProgress(lambda _: None), again=True)
 
 
 def test_acting_settings_are_read_from_the_run_s_config_at_every_evaluation(smoke_run, tmp_path):
     run_path = tmp_path / "acting"
     shutil.copytree(smoke_run, run_path)
-    assert pipeline.Run.open(run_path, "cpu").model().config.test_context == "recent"
+    assert Run.open(run_path, "cpu").model().config.test_context == "recent"
     config = json.loads((run_path / "config.json").read_text())
     config["phases"]["distill"].update(test_context="episode", shooting_candidates=7, test_context_size=5)
     (run_path / "config.json").write_text(json.dumps(config))
-    acting = pipeline.Run.open(run_path, "cpu").model().config
+    acting = Run.open(run_path, "cpu").model().config
     assert (acting.test_context, acting.shooting_candidates, acting.test_context_size) == ("episode", 7, 5)
     # a config from before a setting existed leaves the model's own
     del config["phases"]["distill"]["shooting_candidates"]
     (run_path / "config.json").write_text(json.dumps(config))
-    stored = pipeline.tiMe.load_model(run_path / "model" / "time.safetensors").config.shooting_candidates
-    assert stored != 7 and pipeline.Run.open(run_path, "cpu").model().config.shooting_candidates == stored
+    stored = tiMe.load_model(run_path / "model" / "time.safetensors").config.shooting_candidates
+    assert stored != 7 and Run.open(run_path, "cpu").model().config.shooting_candidates == stored
     # the same model, evaluated again, acts on the new context alone: with contexts of one transition,
     # the embeddings after the first step (one row per env, logged first) are the same either way and
     # the later ones differ
-    pipeline.evaluate_tasks(pipeline.Run.open(run_path, "cpu"), pipeline.PrintProgress(lambda _: None))
+    evaluate_tasks(Run.open(run_path, "cpu"), PrintProgress(lambda _: None))
     before, after = (np.load(path / "eval" / "embeddings.npz", allow_pickle=False)
                      for path in (smoke_run, run_path))
     assert np.array_equal(before["task_index"], after["task_index"])
@@ -251,8 +256,8 @@ def test_acting_settings_are_read_from_the_run_s_config_at_every_evaluation(smok
     assert {r["acting"]["test_context"] for r in records if r["method"] == "tiMe"} == {"episode"}
     config["phases"]["distill"]["test_context"] = "last"
     (run_path / "config.json").write_text(json.dumps(config))
-    with pytest.raises(pipeline.BadInput, match="config.json: phases.distill: test_context must be one of recent"):
-        pipeline.Run.open(run_path, "cpu")  # refused as the run is opened, before any rollout
+    with pytest.raises(BadInput, match="config.json: phases.distill: test_context must be one of recent"):
+        Run.open(run_path, "cpu")  # refused as the run is opened, before any rollout
 
 
 def test_distill_writes_each_loss_curve_and_what_it_kept_of_the_teachers(smoke_run, halfcheetah_smoke):
@@ -315,7 +320,7 @@ def test_dynamics_families_run_end_to_end_on_the_smoke_preset(tmp_path, family, 
     result = invoke("run", family, *(["--mdps", mdps] if mdps else []), "--preset", "smoke", "--out", out)
     assert result.exit_code == 0, result.output
     config = json.loads((out / "config.json").read_text())
-    fam = pipeline.FAMILIES[family]
+    fam = envs.FAMILIES[family]
     assert config["parameter"] == fam.parameter and config["mdps"] == (mdps or fam.default_mdps)
     assert config["phases"]["extract"]["teacher"]["kind"] == "bcq"
     records = json.loads((out / "eval" / "results.json").read_text())
@@ -323,7 +328,7 @@ def test_dynamics_families_run_end_to_end_on_the_smoke_preset(tmp_path, family, 
     assert sorted(r["task"] for r in records if r["method"] == "oracle") == pytest.approx(fam.test_tasks)
     # train, test and the midpoints between train tasks
     tiMe_tasks = sorted(r["task"] for r in records if r["method"] == "tiMe")
-    assert tiMe_tasks == pytest.approx(sorted({*config["train_tasks"], *fam.test_tasks, *pipeline.sweep_tasks(config)}))
+    assert tiMe_tasks == pytest.approx(sorted({*config["train_tasks"], *fam.test_tasks, *sweep_tasks(config)}))
     # the thermostat reports no velocity; halfcheetah-mass does, but has no target to sweep it against
     assert all(("mean_velocity" in r) == (family == "halfcheetah-mass") for r in records)
     plots = {p.stem for p in (out / "plots").glob("*.png")}

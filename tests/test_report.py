@@ -1,15 +1,14 @@
 """report.py on fabricated run folders: the normalized-score arithmetic and every figure."""
 
-import inspect
 import json
 
 import numpy as np
 import pytest
 from helpers import invoke
 
-import pipeline
-import report
-import tiMe
+from bmrl import diagnostics, report
+from bmrl.presets import phase_settings
+from bmrl.run import RUN_FORMAT
 
 TRAIN, TEST = [0.0, 1.0, 2.0], [0.5, 1.5]
 
@@ -24,9 +23,10 @@ def fabricated_run(path, tiMe_test_returns=(-100.0, -100.0)):
     (path / "eval").mkdir(parents=True)
     (path / "curves").mkdir()
     (path / "config.json").write_text(json.dumps({
-        "bmrl_run": 1, "family": "halfcheetah", "env_id": "bmrl/HalfCheetahVel-v0", "parameter": "target_velocity",
+        "bmrl_run": RUN_FORMAT, "family": "halfcheetah", "env_id": "bmrl/HalfCheetahVel-v0",
+        "parameter": "target_velocity",
         "mdps": 3, "train_tasks": TRAIN, "test_tasks": TEST, "preset": "smoke", "seed": 0, "device": "cpu",
-        "phases": pipeline.phase_settings("smoke", "halfcheetah")}))
+        "phases": phase_settings("smoke", "halfcheetah")}))
     (path / "phases.json").write_text(json.dumps({p: {"wall_s": 1.0} for p in
                                                   ("collect", "extract", "distill", "oracle", "evaluate")}))
     records = []
@@ -147,20 +147,17 @@ def test_failure_split_separates_stalled_tasks_from_the_rest(tmp_path):
     assert tested.split()[-2:] == ["0.33", "0.95"]
 
 
-def test_visits_table_reports_a_diagnosis_made_before_a_measure_existed(tmp_path):
-    """A run diagnosed before generator_spread was measured still reports, without that column."""
+def test_visits_table_gives_a_row_per_source_of_states_with_every_measure(tmp_path):
     run = fabricated_run(tmp_path / "run")
-    old = {"states": "tiMe's visits", "tasks": 3, "distance_to_data": 0.3, "generator_error": 0.5,
-           "generator_teacher_to_average": 0.6, "perturbation_error": 0.004, "perturbation_size": 0.01,
-           "q_agreement": 0.13, "q_regret": 0.8}
-    diagnosis = {"tasks": TRAIN, "episodes": 2, "rows": [], "fidelity_at_visits": [old]}
+    row = {"states": "tiMe's visits", "tasks": 3, "distance_to_data": 0.3, "generator_error": 0.5,
+           "generator_teacher_to_average": 0.6, "generator_spread": 0.03, "generator_teacher_spread": 0.12,
+           "perturbation_error": 0.004, "perturbation_size": 0.01, "q_agreement": 0.13, "q_regret": 0.8}
+    diagnosis = {"tasks": TRAIN, "episodes": 2, "rows": [], "fidelity_at_visits": [row, {**row, "states": "held-out"}]}
     (run / "eval" / "diagnosis.json").write_text(json.dumps(diagnosis))
-    titles = [column.header for column in report.visits_table(run).columns]
-    assert "|G_S - G_j|²" in titles and "G_S spread over z" not in titles
-    diagnosis["fidelity_at_visits"] = [{**old, "generator_spread": 0.03, "generator_teacher_spread": 0.12}]
-    (run / "eval" / "diagnosis.json").write_text(json.dumps(diagnosis))
-    titles = [column.header for column in report.visits_table(run).columns]
-    assert "G_S spread over z" in titles and "G_j spread over z" in titles
+    table = report.visits_table(run)
+    titles = [column.header for column in table.columns]
+    assert {"|G_S - G_j|²", "G_S spread over z", "G_j spread over z"} <= set(titles) and table.row_count == 2
+    assert list(table.columns[titles.index("distance to data (stds)")].cells) == ["0.30", "0.30"]
 
 
 def test_embedding_pc1_is_monotone_only_where_the_embedding_follows_the_task(tmp_path):
@@ -192,9 +189,8 @@ def test_embedding_pc1_is_monotone_only_where_the_embedding_follows_the_task(tmp
 
 
 def test_the_probe_r2_of_the_report_is_the_fidelity_file_s():
-    """report.py imports nothing of the project, so it holds its own copy of tiMe.py's R²: the
-    evaluation's probe R² and the buffer contexts' must stay one measure."""
-    assert inspect.getsource(report.r_squared) == inspect.getsource(tiMe.r_squared)
+    """The evaluation's probe R² and the buffer contexts' (model/fidelity.json) are one measure."""
+    assert diagnostics.r_squared is report.r_squared
     targets = np.array([0.0, 1.0, 2.0, 3.0])
     assert report.r_squared(targets, targets) == 1.0
     assert report.r_squared(np.full(4, targets.mean()), targets) == 0.0

@@ -57,9 +57,7 @@ def normalized_score(value: float, random: float, reference: float) -> float | N
 
 
 # A task whose teachers beat random by less than this share of their median margin over the train
-# tasks gets no score against them: there a ratio divides by noise. On halfcheetah-29 (seed 2, 5 target
-# proposals) one train task's teachers earned 3.6 more than random in the evaluation's 2 episodes,
-# against a median of 158, and tiMe's 43.9 there made the train mean 2.29 instead of 0.80.
+# tasks gets no score against them: there a ratio divides by noise (docs/diagnosis.md).
 TEACHER_FLOOR = 0.1
 
 
@@ -625,7 +623,7 @@ def diagnosis_table(run: Path) -> Table | None:
 
 
 # The measures of the fidelity file that the diagnosis repeats where the policies go
-# (pipeline.fidelity_at_visits), besides each source's distance to the data.
+# (diagnostics.fidelity_at_visits), besides each source's distance to the data.
 VISIT_MEASURES = ("generator_error", "generator_teacher_to_average", "generator_spread", "generator_teacher_spread",
                   "perturbation_error", "perturbation_size", "q_agreement", "q_regret")
 VISIT_COLUMNS = [("tasks", "tasks", "{:d}"), ("distance_to_data", "distance to data (stds)", "{:.2f}")] + [
@@ -642,10 +640,9 @@ def visits_table(run: Path) -> Table | None:
                           "against the held-out transitions; distance to data: to the nearest train state of "
                           "the MDP, in the data's standard deviations per dimension")
     rows = diagnosis["fidelity_at_visits"]
-    columns = [c for c in VISIT_COLUMNS if c[0] in rows[0]]  # a run diagnosed before a measure existed lacks it
     table.add_column("states")
-    for _, title, _ in columns:
+    for _, title, _ in VISIT_COLUMNS:
         table.add_column(title, justify="right")
     for row in rows:
-        table.add_row(row["states"], *(fmt.format(row[key]) for key, _, fmt in columns))
+        table.add_row(row["states"], *(fmt.format(row[key]) for key, _, fmt in VISIT_COLUMNS))
     return table

@@ -35,10 +35,12 @@ import gymnasium as gym
 import numpy as np
 
 import envs
-import pipeline
 import sac
+from bmrl.errors import BadInput, checked
+from bmrl.families import env_family, family_of, file_name
+from bmrl.progress import Progress
+from bmrl.run import Run
 
-BadInput = pipeline.BadInput
 TASKS_FILE = "tasks.json"  # names the family, the task keyword and each buffer file's task value
 
 
@@ -116,7 +118,7 @@ def read_buffer_folder(folder: Path) -> tuple[list[Mdp], dict]:
             raise BadInput(f"{folder / TASKS_FILE} names {file!r}, which is not a file in {folder}")
         if not isinstance(task, (int, float)) or isinstance(task, bool):
             raise BadInput(f"{folder / TASKS_FILE}: the task value of {file} must be a number, got {task!r}")
-        mdps.append(Mdp(str(path), family, spec["parameter"], float(task), pipeline.checked(sac.load_batch, path),
+        mdps.append(Mdp(str(path), family, spec["parameter"], float(task), checked(sac.load_batch, path),
                         None if bound is None else float(bound)))
         checksums[file] = sha256(path)
     return mdps, {"path": str(folder.resolve()), "format": "bmrl buffer files", "sha256": checksums}
@@ -274,7 +276,7 @@ def check(mdps: list[Mdp]) -> tuple[str | envs.Family, dict]:
     if first.family in envs.FAMILIES:
         fam = envs.FAMILIES[first.family]
     elif first.family is not None:
-        fam = pipeline.env_family(first.family, first.parameter, tasks, None)
+        fam = env_family(first.family, first.parameter, tasks, None)
     else:
         fam, extra = offline_family(mdps)
     obs_dim, act_dim = (first.batch["obs"].shape[1], first.batch["actions"].shape[1]) if fam.env_id is None else \
@@ -295,8 +297,8 @@ def check(mdps: list[Mdp]) -> tuple[str | envs.Family, dict]:
 
 
 def import_run(sources: list[str], out: Path, preset: str, seed: int, device: str, precision: str,
-               root: Path | None, progress: pipeline.Progress, env_id: str | None = None,
-               task_kwarg: str | None = None, no_env: bool = False, groups: int = 1) -> pipeline.Run:
+               root: Path | None, progress: Progress, env_id: str | None = None,
+               task_kwarg: str | None = None, no_env: bool = False, groups: int = 1) -> Run:
     """A new run folder at ``out`` whose collect phase is the imported data: each source is a folder with
     a tasks.json (bmrl buffer files, any number of MDPs) or a Minari dataset (one MDP). ``env_id``,
     ``task_kwarg`` and ``no_env`` say what Minari datasets of an env that is no bmrl family's are."""
@@ -320,7 +322,7 @@ def import_run(sources: list[str], out: Path, preset: str, seed: int, device: st
         provenance.append(origin)
     family, extra = check(mdps)
     # Nothing is written before here: a refused import leaves --out as it was.
-    run = pipeline.Run.prepare(family, len(mdps), preset, seed, device, out, precision,
+    run = Run.prepare(family, len(mdps), preset, seed, device, out, precision,
                                train_tasks=[m.task for m in mdps], extra={**extra, "imported": {
                                    "sources": provenance, "time": datetime.now().isoformat(timespec="seconds")}},
                                groups=groups)
@@ -378,7 +380,7 @@ def minari_root(root: Path):
             os.environ["MINARI_DATASETS_PATH"] = before
 
 
-def export_minari(run_path: Path, root: Path | None, progress: pipeline.Progress) -> list[str]:
+def export_minari(run_path: Path, root: Path | None, progress: Progress) -> list[str]:
     """Each MDP's batch of a run as the Minari dataset ``bmrl/<family>/task_XX-v0`` under ``root``, its
     task value in the env spec's kwargs (ids allow no dots); the family's interval and test tasks go
     into the namespace ``bmrl/<family>``'s metadata. Returns the ids."""
@@ -387,12 +389,12 @@ def export_minari(run_path: Path, root: Path | None, progress: pipeline.Progress
     from minari.namespace import create_namespace, list_local_namespaces, update_namespace_metadata
     from minari.storage import get_dataset_path
 
-    run = pipeline.Run.open(run_path, "cpu")
+    run = Run.open(run_path, "cpu")
     config, batches = run.config, run.buffers()
-    fam = pipeline.family_of(config)
+    fam = family_of(config)
     if fam.env_id is None:
         raise BadInput(f"{run_path}: its data came with no env, and a Minari dataset holds its env's spec")
-    namespace = f"bmrl/{pipeline.file_name(fam.name)}"
+    namespace = f"bmrl/{file_name(fam.name)}"
     ids = [f"{namespace}/task_{k:02d}-v0" for k in range(len(batches))]
     # absolute: Minari builds some of its paths twice over from a relative root
     root = (Path(root) if root is not None else get_dataset_path()).resolve()

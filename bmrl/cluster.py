@@ -57,14 +57,31 @@ class Job:
 
 @dataclass
 class RayOptions:
-    """``address``: an existing cluster's (else ``RAY_ADDRESS``, else a local Ray started here);
-    ``threads``: each task's torch threads (else the driver's, which gives the serial engine's bytes)."""
+    """``address``: an existing cluster's (else ``RAY_ADDRESS``, else a local Ray started here); what
+    each group's task reserves and how often it is retried; ``threads``: each task's torch threads
+    (else the driver's, which gives the serial engine's bytes)."""
 
     address: str | None = None
     num_cpus: float = 1.0
     num_gpus: float = 0.0
     max_retries: int = 2
     threads: int | None = None
+
+    @classmethod
+    def from_env(cls, address: str | None) -> RayOptions:
+        """The options, with a task's resources and retries from ``BMRL_RAY_CPUS``, ``BMRL_RAY_GPUS`` and
+        ``BMRL_RAY_RETRIES`` where they are set."""
+        found = {}
+        for name, key, kind in (("BMRL_RAY_CPUS", "num_cpus", float), ("BMRL_RAY_GPUS", "num_gpus", float),
+                                ("BMRL_RAY_RETRIES", "max_retries", int)):
+            if name in os.environ:
+                try:
+                    found[key] = kind(os.environ[name])
+                except ValueError:
+                    found[key] = -1
+                if found[key] < 0:
+                    raise ClusterError(f"{name} must be a number of at least 0, got {os.environ[name]!r}")
+        return cls(address, **found)
 
 
 def run_jobs(jobs: list[Job], engine: str, progress, on_done: Callable[[Job, dict[str, bytes]], None],
@@ -82,10 +99,9 @@ def run_jobs(jobs: list[Job], engine: str, progress, on_done: Callable[[Job, dic
 # --------------------------------------------------------------------------- the process
 
 # glibc's malloc hands a large freed block back to the kernel, and the next update's tensors of the
-# same size then fault every page in again, zeroed by the kernel: at K = 29 a SAC update took 6-9k
-# minor page faults and a BCQ update 16-19k (bench/allocator.py, BENCHMARKS.md "Freed memory kept in the heap").
-# Blocks up to MMAP_THRESHOLD come from the heap instead, and the heap keeps up to TRIM_THRESHOLD of
-# freed memory, more than one update's tensors; then an update faults no page in.
+# same size then fault every page in again, zeroed by the kernel. Blocks up to MMAP_THRESHOLD come
+# from the heap instead, and the heap keeps up to TRIM_THRESHOLD of freed memory, more than one
+# update's tensors; then an update faults no page in (docs/precision.md#freed-memory-kept-in-the-heap).
 M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # mallopt's parameter numbers (malloc.h)
 MMAP_THRESHOLD = 32 << 20  # the ceiling of glibc's own sliding threshold on 64-bit Linux
 TRIM_THRESHOLD = 256 << 20
@@ -127,7 +143,7 @@ def run_job(work: Callable[..., dict[str, bytes]], args: tuple, threads: int, pr
 
 
 class QueueProgress:
-    """``pipeline.Progress`` inside a Ray task: every call goes to the driver through a Ray queue, where
+    """``bmrl.progress.Progress`` inside a Ray task: every call goes to the driver through a Ray queue, where
     ``relay`` replays it on the real display."""
 
     def __init__(self, queue, job: int):
@@ -165,14 +181,12 @@ def relay(queue, progress, bars: dict[tuple[int, int], Any]) -> None:
 def warn_if_oversubscribed(jobs: int, ray_cpus: float, cpus_per_job: float, threads: int, cores: int,
                            progress) -> None:
     """On a local Ray, tasks that run at once with the driver's torch threads each can ask for more
-    threads than the machine has cores, which slows them all down: two groups of halfcheetah's 8 MDPs
-    at two threads each on two cores took 3.8-5.4x as long per phase as at one thread each
-    (``bench/groups.py --oversubscribed``, BENCHMARKS.md "Groups of MDPs")."""
+    threads than the machine has cores, which slows them all down (docs/cluster.md#threads-on-one-machine)."""
     at_once = min(jobs, int(ray_cpus // cpus_per_job) if cpus_per_job > 0 else jobs)
     if at_once > 1 and at_once * threads > cores:
         fit = max(1, cores // at_once)
         progress.note(f"warning: {at_once} Ray tasks at once with {threads} torch threads each on {cores} cores "
-                      f"slow each other down; run with OMP_NUM_THREADS={fit}, or --ray-cpus {threads:g} to run "
+                      f"slow each other down; run with OMP_NUM_THREADS={fit}, or BMRL_RAY_CPUS={threads:g} to run "
                       "fewer at once")
 
 

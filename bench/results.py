@@ -1,0 +1,106 @@
+"""RESULTS.md from run folders: today's default presets, per family, over the seeds given.
+
+    python bench/results.py runs/point-s0 runs/point-s1 runs/point-s2 runs/hopper-s0 ... [--out RESULTS.md]
+
+Every figure comes from the runs' own files (eval/results.json scored as ``bmrl report`` scores it,
+phases.json's wall times and processors, config.json's settings and versions); none is typed. A run
+of another preset than ``default`` is refused: RESULTS.md holds the defaults only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from datetime import date
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import sac  # noqa: E402
+from bmrl import report  # noqa: E402
+from bmrl.errors import BadInput  # noqa: E402
+from bmrl.run import Run  # noqa: E402
+
+METHODS = ("tiMe", "teacher", "batch_sac", "bcq_merged")
+
+
+def spread(values: list[float]) -> str:
+    """mean ± sample std (n) over the seeds."""
+    if not values:
+        return ""
+    std = f" ± {np.std(values, ddof=1):.2f}" if len(values) > 1 else ""
+    return f"{np.mean(values):.2f}{std} ({len(values)})"
+
+
+def run_figures(run: Run) -> dict:
+    """One run's scores per method: the mean over the test tasks against the oracle, its lowest test
+    cell, and the means against the teachers on the train tasks and the sweep."""
+    rows = report.score_rows(run.path)
+    figures = {}
+    for method in METHODS:
+        mine = [r for r in rows if r["method"] == method]
+        test = [r["normalized"] for r in mine if r["split"] == "test" and r["normalized"] is not None]
+        figures[method] = {"test": float(np.mean(test)) if test else None, "lowest": min(test) if test else None,
+                           "train": report.split_mean(mine, "train"), "sweep": report.split_mean(mine, "sweep")}
+    done = run.done()
+    figures["wall_min"] = sum(mark["wall_s"] for mark in done.values()) / 60
+    figures["machines"] = sorted({mark.get("machine", "?") for mark in done.values()})
+    figures["finished"] = max(mark.get("finished", "") for mark in done.values())[:10]
+    return figures
+
+
+def family_section(family: str, runs: list[Run]) -> list[str]:
+    config = runs[0].config
+    figures = [run_figures(run) for run in runs]
+    seeds = sorted(run.config["seed"] for run in runs)
+    lines = [f"## {family}, {config['mdps']} MDPs", "",
+             "| method | test vs oracle | lowest test cell | train vs teachers | sweep vs teachers |",
+             "| --- | --- | --- | --- | --- |"]
+    for method in METHODS:
+        cells = [spread([f[method][key] for f in figures if f[method][key] is not None])
+                 for key in ("test", "lowest", "train", "sweep")]
+        if any(cells):
+            lines.append(f"| {method} | " + " | ".join(cells) + " |")
+    walls = [f["wall_min"] for f in figures]
+    versions = {run.config["versions"].get("bmrl", "unrecorded") for run in runs}
+    lines += ["", f"- seeds {', '.join(map(str, seeds))}; wall time {min(walls):.1f}-{max(walls):.1f} min per run",
+              f"- CPU: {'; '.join(sorted({m for f in figures for m in f['machines']}))}",
+              f"- commit: {', '.join(sorted(versions))}; precision {config['precision']}; "
+              f"finished {', '.join(sorted({f['finished'] for f in figures}))}",
+              f"- command: `bmrl run {family} --mdps {config['mdps']} --seed S` (S = {', '.join(map(str, seeds))})", ""]
+    return lines
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("runs", nargs="+", type=Path, help="finished run folders of the default preset")
+    parser.add_argument("--out", type=Path, default=ROOT / "RESULTS.md")
+    args = parser.parse_args(argv)
+    by_family: dict[str, list[Run]] = {}
+    try:
+        for path in args.runs:
+            run = Run.open(path, "cpu")
+            run.require("evaluate")
+            if run.config["preset"] != "default":
+                raise BadInput(f"{path} is of preset {run.config['preset']}; RESULTS.md holds the defaults only")
+            by_family.setdefault(run.config["family"], []).append(run)
+    except BadInput as e:
+        sys.exit(f"error: {e}")
+    lines = ["# Results of the default presets", "",
+             f"Written by `python bench/results.py` on {date.today().isoformat()} from "
+             f"{len(args.runs)} run folders; nothing here is typed by hand. Each cell is the mean ± sample std "
+             "over seeds (n). normalized = (R - R_random) / (R_reference - R_random); the reference is the oracle "
+             "(SAC from scratch on that task) for the test tasks, the teachers' return (interpolated between "
+             "train tasks) for train and sweep.", ""]
+    for family, runs in by_family.items():
+        lines += family_section(family, runs)
+    sac.write_atomic(args.out, "\n".join(lines).encode())
+    print(json.dumps({"wrote": str(args.out), "families": sorted(by_family)}))
+
+
+if __name__ == "__main__":
+    main()
