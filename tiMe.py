@@ -17,9 +17,8 @@ of them (``test_context``). With BCQ teachers the policy is BCQ's (propose with 
 xi_S, argmax Q_S); with Batch SAC teachers (the toy) it is random shooting: the argmax of Q_S over
 uniformly random actions.
 
-Minibatches are stratified: ``batch_per_task`` transitions from every train MDP, so each batched
-teacher evaluates its own slice in one call. That is Algorithm 1's "pick an MDP j at random" with
-the MDPs drawn evenly.
+Minibatches are stratified, ``batch_per_task`` transitions from every train MDP, so each batched
+teacher evaluates its own slice in one call: Algorithm 1's "pick an MDP j at random", drawn evenly.
 """
 
 from __future__ import annotations
@@ -27,7 +26,6 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
@@ -173,7 +171,8 @@ class TiMe(nn.Module):
         self.register_buffer("q_mean", torch.zeros(()))
         self.register_buffer("q_std", torch.ones(()))
         self.context_encoder = ContextEncoder(self.transition_dim, c)
-        self.state_action_encoder = mlp(obs_dim + act_dim, c.state_action_width, c.state_action_layers, c.state_action_dim)
+        self.state_action_encoder = mlp(obs_dim + act_dim, c.state_action_width, c.state_action_layers,
+                                        c.state_action_dim)
         self.predictor = mlp(c.state_action_dim + m, c.model_width, c.model_layers, obs_dim + 1)
         self.super_q = mlp(obs_dim + act_dim + m, c.q_width, c.q_layers, 1)
         if bcq_heads:
@@ -271,10 +270,8 @@ def load_teachers(path: str | Path, device: str = "cpu") -> Teachers:
 
 
 class ContextSampler:
-    """The K train batches on the device; draws transitions with a context from the same MDP.
-
-    Given the teachers, it also holds Q_j at every transition's own (s, a): that target never
-    changes during the distillation, so it is computed once instead of at every minibatch."""
+    """The K train batches on the device; draws transitions with a context from the same MDP. Given
+    the teachers, it also holds Q_j at every transition's (s, a), a target that never changes."""
 
     def __init__(self, batches: list[dict[str, np.ndarray]], device="cpu", teachers: Teachers | None = None):
         buffers = bcq.BatchSampler(batches, device)
@@ -306,9 +303,6 @@ class ContextSampler:
         if self.teacher_q is not None:
             batch["teacher_q"] = self.teacher_q[rows[:, None], idx]
         return batch
-
-
-ProgressFn = Callable[[int, dict], None]
 
 
 def centred(values: torch.Tensor) -> torch.Tensor:
@@ -385,16 +379,13 @@ def scale_to_q_loss(values: torch.Tensor) -> torch.Tensor:
 
 
 def train(batches: list[dict[str, np.ndarray]], teachers: Teachers, max_action: float,
-          config: TiMeConfig, seed: int = 0, device: str = "cpu", progress: ProgressFn | None = None,
+          config: TiMeConfig, seed: int = 0, device: str = "cpu", progress: sac.ProgressFn | None = None,
           progress_every: int = 500, checkpoint: sac.CheckpointFn | None = None,
           resume: sac.TrainingState | None = None) -> TiMe:
-    """Distil the K teachers into one TiMe model (Algorithm 1, lines 2-13).
-
-    ``progress(update, info)`` is called every ``progress_every`` updates and at the last one;
-    ``info`` holds each loss term averaged over the updates since the previous call, the learning
-    rate and the updates/s so far. ``checkpoint`` is offered the training's state at the same
-    points, and from a ``resume`` state the training goes on to the very model an uninterrupted
-    one gives."""
+    """Distil the K teachers into one TiMe model (Algorithm 1, lines 2-13). Every ``progress_every``
+    updates and at the last, ``progress(update, info)`` gets each loss term's mean since its last call,
+    the learning rate and the updates/s, and ``checkpoint`` the training's state: from a ``resume``
+    state the training goes on to the very model an uninterrupted one gives."""
     torch.manual_seed(seed)
     if len(batches) != teachers.k:
         raise ValueError(f"{len(batches)} batches but {teachers.k} teachers")

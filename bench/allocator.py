@@ -41,8 +41,8 @@ import update_variants  # noqa: E402
 
 import tiMe  # noqa: E402
 from bmrl import cluster, phases  # noqa: E402
+from bmrl.machine import machine  # noqa: E402
 from bmrl.progress import PrintProgress  # noqa: E402
-from bmrl.run import machine  # noqa: E402
 
 SIDES = ("default", "kept")
 UPDATES = ("sac_k29", "bcq_k29", "sac_k1", "bcq_k1", "distill_k29")

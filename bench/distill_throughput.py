@@ -44,8 +44,8 @@ import random_data  # noqa: E402
 import bcq  # noqa: E402
 import sac  # noqa: E402
 import tiMe  # noqa: E402
+from bmrl.machine import machine  # noqa: E402
 from bmrl.presets import phase_settings  # noqa: E402
-from bmrl.run import machine  # noqa: E402
 
 MATMULS = ("aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm")
 SIZES = {"point": dict(k=3, n=5_000, obs=2, act=2), "halfcheetah": dict(k=29, n=60_000, obs=17, act=6)}

@@ -34,8 +34,9 @@ sys.path.insert(0, str(ROOT / "bench"))
 import short_run  # noqa: E402
 
 from bmrl import cluster, phases  # noqa: E402
+from bmrl.machine import machine  # noqa: E402
 from bmrl.progress import PrintProgress  # noqa: E402
-from bmrl.run import Run, machine  # noqa: E402
+from bmrl.run import Run  # noqa: E402
 
 
 def ray_start_up() -> dict:

@@ -34,8 +34,8 @@ from random_data import random_batches  # noqa: E402
 import bcq  # noqa: E402
 import envs  # noqa: E402
 import sac  # noqa: E402
+from bmrl.machine import machine  # noqa: E402
 from bmrl.presets import phase_settings  # noqa: E402
-from bmrl.run import machine  # noqa: E402
 
 K, OBS_DIM, ACT_DIM, BUFFER_SIZE = 29, 17, 6, 10_000
 

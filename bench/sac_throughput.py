@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from random_data import random_batches  # noqa: E402
 
 import sac  # noqa: E402
-from bmrl.run import machine  # noqa: E402
+from bmrl.machine import machine  # noqa: E402
 
 OBS_DIM, ACT_DIM, BATCH, BUFFER_SIZE = 17, 6, 256, 10_000
 WIDTHS, KS = (256, 128, 64), (1, 16, 29)

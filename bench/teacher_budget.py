@@ -31,7 +31,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import bcq  # noqa: E402
 import tiMe  # noqa: E402
 from bmrl import evaluation  # noqa: E402
-from bmrl.run import Run, machine  # noqa: E402
+from bmrl.machine import machine  # noqa: E402
+from bmrl.run import Run  # noqa: E402
 
 CHECKPOINT = "checkpoints/extract-teachers.safetensors"
 

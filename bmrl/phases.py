@@ -18,7 +18,7 @@ import tiMe
 from bmrl import cluster
 from bmrl.diagnostics import diagnose, fidelity, split_holdout
 from bmrl.errors import BadInput, checked
-from bmrl.evaluation import NO_ENV, MemorylessPolicy, evaluate, run_episodes
+from bmrl.evaluation import NO_ENV, MemorylessPolicy, checked_episodes, evaluate, evaluate_tasks, run_episodes
 from bmrl.progress import Progress
 from bmrl.run import Checkpoints, Run, json_bytes, phase, refuse_diverged, refuse_diverged_losses, report_every, save
 
@@ -374,3 +374,18 @@ def oracle(run: Run, progress: Progress) -> None:
 
 
 PHASES = (collect, extract, distill, oracle, evaluate, diagnose)
+
+
+def evaluate_run(run: Run, progress: Progress, tasks: list[float] | None = None, episodes: int | None = None,
+                 with_oracle: bool = False) -> None:
+    """``bmrl evaluate``: the oracle first if asked for, then records for ``tasks`` (which do not stand
+    in for the evaluate phase), or else the evaluate phase again."""
+    checked_episodes(episodes, run.config)
+    if with_oracle and not run.offline:  # the oracle's training is long: not for a run with nothing to test
+        run.require("distill")
+    if with_oracle:
+        oracle(run, progress)
+    if tasks:
+        evaluate_tasks(run, progress, tasks, episodes)
+    else:
+        evaluate(run, progress, again=True, episodes=episodes)

@@ -15,15 +15,12 @@ import functools
 import io
 import json
 import os
-import platform
-import subprocess
 import time
 from collections.abc import Callable
 from dataclasses import asdict, replace
 from datetime import datetime
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
 import torch
 from safetensors import safe_open
@@ -35,9 +32,10 @@ import envs
 import sac
 import tiMe
 from bmrl import cluster
+from bmrl import machine as host
 from bmrl.errors import BadInput, cannot_write, checked
 from bmrl.families import MAX_MDPS, env_family, family_of, file_name, parse_tasks
-from bmrl.presets import GROUP_SEED_STRIDE, PRESETS, SEED_OFFSETS, phase_settings, preset_row
+from bmrl.presets import GROUP_SEED_STRIDE, PRESETS, SEED_OFFSETS, phase_settings
 from bmrl.progress import Progress
 
 # The most episodes per task an evaluation may ask for: a typo fails at once instead of never ending.
@@ -46,76 +44,6 @@ MAX_EPISODES = 1000
 RUN_FORMAT = 2
 PHASE_NAMES = ("collect", "extract", "distill", "oracle", "evaluate", "diagnose")
 
-
-# --------------------------------------------------------------------------- the machine
-
-
-def versions() -> dict[str, str]:
-    import mujoco
-
-    return {"bmrl": source_commit(), "python": platform.python_version(), "torch": torch.__version__,
-            "gymnasium": gym.__version__, "mujoco": mujoco.__version__, "numpy": np.__version__}
-
-
-def source_commit() -> str:
-    """The git commit of the code that runs (``+changes`` if its files differ from it), or "unknown"
-    for an install outside a git checkout."""
-    root = Path(__file__).resolve().parents[1]
-    try:
-        commit = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True,
-                                text=True, timeout=10, check=True).stdout.strip()
-        changed = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-                                 capture_output=True, text=True, timeout=10, check=True).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-    return commit + ("+changes" if changed else "")
-
-
-def machine(device: str) -> str:
-    """The processor a phase ran on, for phases.json: a run resumed in another session may finish on
-    another kind of CPU, and its phases' wall times are only comparable on the same one. With
-    ``--engine ray`` it is the driver's; the groups ran wherever Ray placed them."""
-    if device.startswith("cuda"):
-        return torch.cuda.get_device_name(device)
-    try:
-        with open("/proc/cpuinfo") as f:
-            model = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        model = platform.processor() or platform.machine()
-    return f"{model}, {os.cpu_count()} logical CPUs"
-
-
-def bf16_matrix_units(device: str) -> bool:
-    """CUDA, or a CPU whose flags list bfloat16 matrix or dot-product units (AMX, AVX-512 BF16):
-    where bf16 autocast pays (on other CPUs it is emulated and slower)."""
-    if device == "cuda":
-        return True
-    try:
-        flags = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return False
-    return "amx_bf16" in flags or "avx512_bf16" in flags
-
-
-def resolve_precision(precision: str, preset: str, family: str, device: str) -> str:
-    """``auto``: the preset's precision (bf16 only where a preset says it was measured to keep the
-    scores and is needed for the time budget) if the hardware has bf16 units, else fp32."""
-    if precision == "auto":
-        wanted = preset_row(preset, family).get("precision", "fp32")
-        return "bf16" if wanted == "bf16" and bf16_matrix_units(device) else "fp32"
-    if precision not in sac.PRECISIONS:
-        raise BadInput(f"unknown precision {precision!r}; choose auto or one of {', '.join(sac.PRECISIONS)}")
-    return precision
-
-
-def resolve_device(device: str) -> str:
-    if device == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if device == "cuda" and not torch.cuda.is_available():
-        raise BadInput("--device cuda asked for, but torch sees no CUDA device")
-    if device not in ("cpu", "cuda"):
-        raise BadInput(f"unknown device {device!r}; choose auto, cpu or cuda")
-    return device
 
 # --------------------------------------------------------------------------- the config
 
@@ -299,8 +227,8 @@ class Run:
             raise BadInput(f"--seed must be in [0, 2**31), got {seed}")
         if not 1 <= groups <= n:
             raise BadInput(f"--groups must be in [1, {n}] (the number of MDPs), got {groups}")
-        device = resolve_device(device)
-        requested, precision = precision, resolve_precision(precision, preset, family, device)
+        device = host.resolve_device(device)
+        requested, precision = precision, host.resolve_precision(precision, preset, family, device)
         if out is None:
             stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
             out = Path("runs") / f"{file_name(family)}-n{n}-s{seed}-{stamp}"
@@ -310,7 +238,7 @@ class Run:
             "test_tasks": list(fam.test_tasks),
             "preset": preset, "seed": seed, "seed_offsets": SEED_OFFSETS, "precision": precision,
             "groups": groups, "group_seed_stride": GROUP_SEED_STRIDE,
-            "device": device, "versions": versions(), "phases": phase_settings(preset, family, precision),
+            "device": device, "versions": host.versions(), "phases": phase_settings(preset, family, precision),
             **(extra or {}),
         }
         if "imported" in config:  # the order of someone else's data says nothing of when it was gathered
@@ -352,10 +280,20 @@ class Run:
             family_of(config)
         except BadInput as e:
             raise BadInput(f"{path}: {e}") from None
-        run = cls(path, {**config, "device": resolve_device(device)})
+        run = cls(path, {**config, "device": host.resolve_device(device)})
         run.lock()
         run.done()
         return run
+
+    @classmethod
+    def open_evaluated(cls, paths: list[Path]) -> list[Run]:
+        """Evaluated run folders of one family, for a report over them."""
+        runs = [cls.open(path, "cpu") for path in paths]
+        for run in runs:
+            run.require("evaluate")
+        if len(families := {run.config["family"] for run in runs}) > 1:
+            raise BadInput(f"the runs mix families ({', '.join(sorted(families))}); report one family at a time")
+        return runs
 
     def lock(self) -> None:
         """Make this process the folder's one writer: an exclusive ``flock`` on RUN/.lock, which holds
@@ -378,6 +316,17 @@ class Run:
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
         _LOCKS[key] = fd
+
+    def summary(self) -> str:
+        """What a command says of the run it starts on: the folder and its settings, and a warning
+        where a bf16 run would crawl on a CPU without bf16 units (asked for here, or begun elsewhere)."""
+        c = self.config
+        lines = [f"run folder: {self.path}  ({c['mdps']} MDPs, preset {c['preset']}, device {c['device']}, "
+                 f"{c['precision']})"]
+        if c["precision"] == "bf16" and c["device"] == "cpu" and not host.bf16_matrix_units("cpu"):
+            lines.append("warning: this run is bf16, but this CPU has no bf16 units (AMX, AVX-512 BF16): its SAC and "
+                         "BCQ updates are emulated here, many times slower than in fp32 (docs/precision.md)")
+        return "\n".join(lines)
 
     @property
     def offline(self) -> bool:
@@ -424,7 +373,7 @@ class Run:
     def mark_done(self, phase: str, wall_s: float, **extra) -> None:
         done = self.done()
         done[phase] = {"wall_s": round(wall_s, 2), "device": self.config["device"],
-                       "machine": machine(self.config["device"]),
+                       "machine": host.machine(self.config["device"]),
                        "finished": datetime.now().isoformat(timespec="seconds"), **extra}
         self.write("phases.json", done)
 
@@ -614,6 +563,10 @@ def how_to_run(checkpoint_every: float = CHECKPOINT_EVERY_S, engine: str = "seri
         run.checkpoint_every_s, run.engine, run.ray = checkpoint_every, engine, ray
         return run
     return apply
+
+
+START_OPTIONS = ("family", "env_id", "task_kwarg", "tasks", "test_tasks", "mdps", "preset", "seed", "device", "out",
+                 "precision", "groups")
 
 
 def start(family: str | None, env_id: str | None, task_kwarg: str | None, tasks: str | None, test_tasks: str | None,

@@ -2,17 +2,16 @@ import ast
 import json
 import os
 import subprocess
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
 from helpers import ROOT, assert_bad_input, invoke
 
-import bmrl.run
-import cli
+import bmrl.machine
 import envs
 import sac
-from bmrl.run import resolve_precision
+from bmrl.machine import resolve_precision
+from bmrl.run import Run
 
 
 def test_families_table_lists_every_family():
@@ -125,18 +124,14 @@ def test_imports_run_one_way():
         assert "cli" not in imported(script), script.name
 
 
-def test_auto_precision_is_bf16_only_where_a_preset_asks_and_the_hardware_has_bf16_units(monkeypatch, capsys):
+def test_auto_precision_is_bf16_only_where_a_preset_asks_and_the_hardware_has_bf16_units(monkeypatch):
     for units, expected in ((True, "bf16"), (False, "fp32")):
-        monkeypatch.setattr(bmrl.run, "bf16_matrix_units", lambda device, units=units: units)
-        monkeypatch.setattr(cli, "bf16_matrix_units", lambda device, units=units: units)
+        monkeypatch.setattr(bmrl.machine, "bf16_matrix_units", lambda device, units=units: units)
         assert resolve_precision("auto", "default", "halfcheetah", "cpu") == expected
         assert resolve_precision("auto", "default", "point", "cpu") == "fp32"
         assert resolve_precision("bf16", "default", "point", "cpu") == "bf16"  # asked for, it is taken
     # a bf16 run on a CPU without the units (begun elsewhere, or asked for) says what it will cost
-    run = SimpleNamespace(path=ROOT / "runs" / "x", config={"mdps": 4, "preset": "default", "device": "cpu",
-                                                            "precision": "bf16"})
-    cli.announce(run)
-    assert "no bf16 units" in capsys.readouterr().out
-    monkeypatch.setattr(cli, "bf16_matrix_units", lambda device: True)
-    cli.announce(run)
-    assert "warning" not in capsys.readouterr().out
+    run = Run(ROOT / "runs" / "x", {"mdps": 4, "preset": "default", "device": "cpu", "precision": "bf16"})
+    assert "warning: this run is bf16, but this CPU has no bf16 units" in run.summary()
+    monkeypatch.setattr(bmrl.machine, "bf16_matrix_units", lambda device: True)
+    assert "warning" not in run.summary()

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from helpers import invoke
 
-from bmrl import diagnostics, report
+from bmrl import diagnostics, plots, report
 from bmrl.presets import phase_settings
 from bmrl.run import RUN_FORMAT
 
@@ -97,7 +97,7 @@ def test_a_task_whose_teacher_is_no_better_than_random_gets_no_score_against_it(
 
 def test_report_draws_every_figure_from_the_files_alone(tmp_path):
     run = fabricated_run(tmp_path / "run")
-    paths = report.make_plots(run)
+    paths = plots.make_plots(run)
     names = {p.name for p in paths}
     assert names == {"returns.png", "oracle_curves.png", "velocity_sweep.png", "embedding.png", "sac_curves.png"}
     for path in paths:

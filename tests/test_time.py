@@ -204,5 +204,7 @@ def test_time_runs_copied_alone_with_sac_and_bcq(tmp_path):
                        "--batch-size", "32", "--out", "t")
     assert result.returncode == 0, result.stderr
     result = run_alone(tmp_path, files, "tiMe.py", "b.npz", "--teachers", "t/sac.safetensors", "--updates", "20",
-                       "--max-action", "2", "--out", "m.safetensors")
+                       "--max-action", "2", "--out", "m.safetensors", "--env-id", "Pendulum-v1", "--episodes", "2")
     assert result.returncode == 0 and (tmp_path / "m.safetensors").exists(), result.stderr
+    returns = result.stdout.split("zero-shot return per MDP: [")[1].split("]")[0].split()
+    assert len(returns) == 1 and -2000 < float(returns[0]) < 0  # a Pendulum return: 200 steps of costs in [-16.3, 0]
