@@ -2,18 +2,14 @@
 
 Every weight has a leading task dimension K: agent k only ever sees MDP k's data, and the loss is
 the sum over tasks of each task's mean loss, so one Adam over the stacked weights performs the
-same update as K separate SACs (K = 1 is plain SAC). Two modes:
+same update as K separate SACs (K = 1 is plain SAC). Online, one env per MDP is stepped with the
+others, the whole replay buffer of MDP k is its batch B_k (the paper's data) and a deterministic
+evaluation every so many steps gives its learning curve (the "SAC from scratch" reference). In batch
+mode ("Batch SAC", paper section 5.1) the buffers come from files and no env is touched.
 
-- online: one env per MDP, stepped together; the whole replay buffer of MDP k is that MDP's
-  batch B_k (the paper's data), and a deterministic evaluation every so many steps gives MDP k's
-  learning curve (the "SAC trained from scratch" reference);
-- batch ("Batch SAC", paper section 5.1): the replay buffers are filled from files and the agents
-  learn with no env interaction at all.
-
-All randomness of an update (minibatch indices, the policy's Gaussian noise) is drawn together
-with the minibatch, so an update is a function of (weights, minibatch) alone: that is what lets a
-test check agent k of the batched model against a lone agent, and keeps the update free of host
-synchronisation.
+All randomness of an update (minibatch indices, the policy's noise) is drawn with the minibatch, so
+an update is a function of (weights, minibatch) alone: a test checks agent k of the batched model
+against a lone agent, and the update needs no host synchronisation.
 
 ``precision="bf16"`` runs each update's forward passes under bfloat16 autocast, weights and Adam in
 float32 and the critics' outputs kept in float32. It pays on hardware with bf16 matrix units and at
@@ -211,15 +207,13 @@ class SAC(nn.Module):
         self.alpha_opt.step()
 
         with torch.no_grad():
-            target_params = list(self.critic_target.parameters())
-            torch._foreach_lerp_(target_params, list(self.critic.parameters()), self.config.tau)
+            torch._foreach_lerp_(list(self.critic_target.parameters()), list(self.critic.parameters()), self.config.tau)
         return {"q_loss": q_loss_per_task.detach(), "actor_loss": actor_loss_per_task.detach(),
                 "alpha": alpha.view(-1)}
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
-        """[K * M, obs] observations, M consecutive rows per agent -> [K * M, act] actions
-        (one MDP per agent: M = 1; a lone agent on M envs: K = 1)."""
+        """[K * M, obs] observations, M consecutive rows per agent -> [K * M, act] actions."""
         device = self.log_alpha.device
         obs_t = torch.as_tensor(obs, dtype=torch.float32, device=device).view(self.k, -1, self.obs_dim)
         if deterministic:
@@ -264,8 +258,7 @@ class ReplayBuffer:
     def from_batches(cls, batches: list[dict[str, np.ndarray]], device="cpu") -> ReplayBuffer:
         """Fill K buffers from K batches (dicts of arrays with ``BUFFER_KEYS``), sizes may differ."""
         sizes = [len(b["rewards"]) for b in batches]
-        buffer = cls(len(batches), max(sizes), batches[0]["obs"].shape[1],
-                     batches[0]["actions"].shape[1], device)
+        buffer = cls(len(batches), max(sizes), batches[0]["obs"].shape[1], batches[0]["actions"].shape[1], device)
         for k, batch in enumerate(batches):
             for key in BUFFER_KEYS:
                 value = torch.as_tensor(np.asarray(batch[key], dtype=np.float32), device=device)
@@ -277,8 +270,7 @@ class ReplayBuffer:
     def sample(self, batch_size: int) -> dict[str, torch.Tensor]:
         """A minibatch per MDP, [K, B, dim], plus the policy noise the update will use."""
         idx = (torch.rand(self.k, batch_size, device=self.device) * self.sizes[:, None]).long()
-        batch = {key: value[torch.arange(self.k, device=self.device)[:, None], idx]
-                 for key, value in self.data.items()}
+        batch = {key: value[torch.arange(self.k, device=self.device)[:, None], idx] for key, value in self.data.items()}
         batch["noise_next"] = torch.randn(self.k, batch_size, self.act_dim, device=self.device)
         batch["noise_pi"] = torch.randn(self.k, batch_size, self.act_dim, device=self.device)
         return batch
@@ -445,13 +437,10 @@ def restore_training_state(parts: dict, state: TrainingState) -> int:
 def train_online(env_id: str, env_kwargs: list[dict], config: SACConfig, seed: int = 0,
                  device: str = "cpu", progress: ProgressFn | None = None, checkpoint: CheckpointFn | None = None,
                  resume: TrainingState | None = None):
-    """Train one SAC per MDP online, all at once. Returns (agent, buffer, curve) where
-    ``curve`` is an array [evaluations, 1 + K]: env steps, then each MDP's mean eval return.
-
-    ``checkpoint`` is offered the state (agents, Adam, replay buffers, random states, counters) at
-    every progress report. A ``resume`` goes on from such a state at an episode boundary: the envs'
-    own states are not kept, so each MDP's episode that was running is cut there (its last
-    transition marked truncated) and a new one starts."""
+    """Train one SAC per MDP online, all at once: (agent, buffer, curve), ``curve`` [evaluations, 1 + K]
+    the env steps, then each MDP's mean eval return. ``checkpoint`` is offered the whole state at every
+    progress report; a ``resume`` goes on from one at an episode boundary: the envs' own states are not
+    kept, so each MDP's running episode is cut there (its last transition truncated)."""
     torch.manual_seed(seed)
     np.random.seed(seed)
     envs = make_vector_env(env_id, env_kwargs)
@@ -498,9 +487,8 @@ def train_online(env_id: str, env_kwargs: list[dict], config: SACConfig, seed: i
             actions = agent.act(obs)
         next_obs, rewards, terminations, truncations, infos = envs.step(actions)
         stored_next_obs = next_obs.copy()
-        if "_final_obs" in infos:
-            for j in np.flatnonzero(infos["_final_obs"]):
-                stored_next_obs[j] = infos["final_obs"][j]
+        for j in np.flatnonzero(infos.get("_final_obs", [])):
+            stored_next_obs[j] = infos["final_obs"][j]
         buffer.add({"obs": obs, "actions": actions, "rewards": rewards, "next_obs": stored_next_obs,
                     "terminations": terminations, "truncations": truncations})
         obs = next_obs
@@ -615,12 +603,10 @@ def load_agent(path: str | Path, device: str = "cpu") -> SAC:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(
-        description="Batched SAC: online on K MDPs (writes each MDP's replay buffer), "
-                    "or in batch mode from buffer files.")
+    parser = argparse.ArgumentParser(description="Batched SAC: online on K MDPs (writes each MDP's replay "
+                                                 "buffer), or in batch mode from buffer files.")
     parser.add_argument("--env-id", default="Pendulum-v1", help="gymnasium id ('module:id' ok)")
-    parser.add_argument("--env-kwargs", default="[{}]",
-                        help="JSON list of constructor keywords, one dict per MDP (K = its length)")
+    parser.add_argument("--env-kwargs", default="[{}]", help="JSON list of keywords, one dict per MDP (K MDPs)")
     parser.add_argument("--buffers", nargs="*", default=None,
                         help="batch mode: train on these .npz batches instead of interacting")
     parser.add_argument("--updates", type=int, default=10_000, help="batch mode: gradient steps")

@@ -20,6 +20,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+import envs  # noqa: E402
 import sac  # noqa: E402
 from bmrl import report  # noqa: E402
 from bmrl.errors import BadInput  # noqa: E402
@@ -43,7 +44,8 @@ def run_figures(run: Run) -> dict:
     figures = {}
     for method in METHODS:
         mine = [r for r in rows if r["method"] == method]
-        test = [r["normalized"] for r in mine if r["split"] == "test" and r["normalized"] is not None]
+        test = [r["normalized"] for r in mine if r["normalized"] is not None  # the toy's test tasks are train tasks
+                and np.isclose(r["task"], run.config["test_tasks"]).any()]
         figures[method] = {"test": float(np.mean(test)) if test else None, "lowest": min(test) if test else None,
                            "train": report.split_mean(mine, "train"), "sweep": report.split_mean(mine, "sweep")}
     done = run.done()
@@ -67,7 +69,8 @@ def family_section(family: str, runs: list[Run]) -> list[str]:
             lines.append(f"| {method} | " + " | ".join(cells) + " |")
     walls = [f["wall_min"] for f in figures]
     versions = {run.config["versions"].get("bmrl", "unrecorded") for run in runs}
-    lines += ["", f"- seeds {', '.join(map(str, seeds))}; wall time {min(walls):.1f}-{max(walls):.1f} min per run",
+    wall = f"{walls[0]:.1f}" if len(walls) == 1 else f"{min(walls):.1f}-{max(walls):.1f}"
+    lines += ["", f"- seeds {', '.join(map(str, seeds))}; wall time {wall} min per run (all phases)",
               f"- CPU: {'; '.join(sorted({m for f in figures for m in f['machines']}))}",
               f"- commit: {', '.join(sorted(versions))}; precision {config['precision']}; "
               f"finished {', '.join(sorted({f['finished'] for f in figures}))}",
@@ -89,15 +92,19 @@ def main(argv: list[str] | None = None) -> None:
                 raise BadInput(f"{path} is of preset {run.config['preset']}; RESULTS.md holds the defaults only")
             by_family.setdefault(run.config["family"], []).append(run)
     except BadInput as e:
-        sys.exit(f"error: {e}")
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
     lines = ["# Results of the default presets", "",
              f"Written by `python bench/results.py` on {date.today().isoformat()} from "
-             f"{len(args.runs)} run folders; nothing here is typed by hand. Each cell is the mean ± sample std "
+             f"{len(args.runs)} run folder(s); nothing here is typed by hand. Each cell is the mean ± sample std "
              "over seeds (n). normalized = (R - R_random) / (R_reference - R_random); the reference is the oracle "
              "(SAC from scratch on that task) for the test tasks, the teachers' return (interpolated between "
              "train tasks) for train and sweep.", ""]
     for family, runs in by_family.items():
         lines += family_section(family, runs)
+    missing = [family for family in envs.FAMILIES if family not in by_family]
+    if missing:
+        lines += [f"No run folder of the current code was given for {', '.join(missing)}.", ""]
     sac.write_atomic(args.out, "\n".join(lines).encode())
     print(json.dumps({"wrote": str(args.out), "families": sorted(by_family)}))
 
