@@ -3,9 +3,7 @@ package does the work, the tables and the figures."""
 
 from __future__ import annotations
 
-import signal
 import sys
-import threading
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -19,6 +17,7 @@ import envs
 from bmrl import data, plots, report
 from bmrl.errors import BadInput, cannot_write, checked
 from bmrl.evaluation import checked_episodes
+from bmrl.interrupt import Interruptible, ctrl_c_stops_once
 from bmrl.phases import PHASES, collect, diagnose, distill, evaluate_run, extract, oracle
 from bmrl.progress import PrintProgress
 from bmrl.run import CHECKPOINT_EVERY_S, START_OPTIONS, Run, how_to_run, release_locks, start
@@ -32,38 +31,23 @@ INTERRUPTED = ("[bold red]interrupted:[/] finished phases and each training's la
                "command goes on from there")
 
 
-def interrupt_once(signum, frame) -> None:
-    """Ctrl-C stops the command, and every later press is ignored: a second Ctrl-C while it shuts
-    down cannot end it by signal halfway through closing its files."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    raise KeyboardInterrupt
-
-
 @contextmanager
 def one_line_errors():
     """BadInput, or a file that cannot be written outside a phase (a plot), is one line on stderr and
     exit status 2; Ctrl-C one line and 130, however often it is pressed. The command's run folder
     locks are given back at its end, also to commands that follow in the same process (tests)."""
-    # A process that inherited SIGINT ignored (a background job of a shell script) keeps ignoring it.
-    ours = (threading.current_thread() is threading.main_thread()
-            and signal.getsignal(signal.SIGINT) is signal.default_int_handler)
-    if ours:
-        signal.signal(signal.SIGINT, interrupt_once)
     try:
-        yield
+        with ctrl_c_stops_once():
+            yield
     except (BadInput, OSError) as e:
         message = cannot_write(e) if isinstance(e, OSError) else str(e)
         error_console.print(f"[bold red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)
         raise typer.Exit(2) from None
     except KeyboardInterrupt:  # Ctrl-C: no traceback, and the way on
-        if ours:  # also when the first press came before our handler ran
-            signal.signal(signal.SIGINT, signal.SIG_IGN)
         error_console.print(INTERRUPTED, highlight=False, soft_wrap=True)
         raise typer.Exit(130) from None
     finally:
         release_locks()
-        if ours and signal.getsignal(signal.SIGINT) is interrupt_once:  # no Ctrl-C came: as it was
-            signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 class RichProgress:
@@ -90,12 +74,12 @@ def progress_display():
     """Rich bars on a terminal; elsewhere (a log file, CI), where Rich would show nothing until the
     end, PrintProgress's plain line at every tenth of a bar."""
     if not console.is_terminal:
-        yield PrintProgress(lambda line: console.print(escape(line), highlight=False))
+        yield Interruptible(PrintProgress(lambda line: console.print(escape(line), highlight=False)))
         return
     columns = (TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
                TextColumn("{task.fields[status]}"), TimeElapsedColumn(), TimeRemainingColumn())
     with RichBars(*columns, console=console) as bars:
-        yield RichProgress(bars)
+        yield Interruptible(RichProgress(bars))
 
 
 def print_tables(run: Run, results: bool = True) -> None:

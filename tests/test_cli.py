@@ -1,16 +1,13 @@
 import ast
 import json
 import os
-import signal
 import subprocess
 
 import numpy as np
 import pytest
-import typer
 from helpers import ROOT, assert_bad_input, invoke
 
 import bmrl.machine
-import cli
 import envs
 import sac
 from bmrl.machine import resolve_precision
@@ -138,23 +135,3 @@ def test_auto_precision_is_bf16_only_where_a_preset_asks_and_the_hardware_has_bf
     assert "warning: this run is bf16, but this CPU has no bf16 units" in run.summary()
     monkeypatch.setattr(bmrl.machine, "bf16_matrix_units", lambda device: True)
     assert "warning" not in run.summary()
-
-
-def test_after_a_ctrl_c_every_further_press_is_ignored_until_the_process_ends(capsys):
-    """A second Ctrl-C while a command shuts down must not end it by signal: once the first press is
-    caught, SIGINT stays ignored. A command that ends without one leaves the handler as it was."""
-    previous = signal.signal(signal.SIGINT, signal.default_int_handler)  # as in a terminal
-    try:
-        with pytest.raises(typer.Exit) as exited, cli.one_line_errors():
-            assert signal.getsignal(signal.SIGINT) is cli.interrupt_once
-            signal.raise_signal(signal.SIGINT)  # a real Ctrl-C, handled as it arrives
-        assert exited.value.exit_code == 130
-        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
-        signal.raise_signal(signal.SIGINT)  # a second press: ignored, no KeyboardInterrupt
-        assert "interrupted: finished phases" in capsys.readouterr().err
-        signal.signal(signal.SIGINT, signal.default_int_handler)
-        with cli.one_line_errors():
-            assert signal.getsignal(signal.SIGINT) is cli.interrupt_once
-        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
-    finally:
-        signal.signal(signal.SIGINT, previous)
