@@ -15,6 +15,7 @@ from rich.progress import Progress as RichBars
 
 import envs
 from bmrl import data, plots, report
+from bmrl import play as bmrl_play
 from bmrl.errors import BadInput, cannot_write, checked
 from bmrl.evaluation import checked_episodes
 from bmrl.interrupt import Interruptible, ctrl_c_stops_once
@@ -237,6 +238,25 @@ def run(
     console.print("wall time: " + ", ".join(f"{p} {v['wall_s']:.0f} s" for p, v in folder.done().items()))
     for path in paths:
         console.print(f"wrote {path}")
+
+
+@app.command()
+def play(run: Path = typer.Argument(..., help="a run folder with a distilled model"),
+         task: float = typer.Option(..., "--task", help="the task value to play at (any in the interval)"),
+         episodes: int = typer.Option(1, help="episodes to play"),
+         seed: int = typer.Option(None, help="seed of the env and of tiMe's candidates (default: evaluate's)"),
+         video: Path = typer.Option(None, "--video", help="write the rollout to this .gif or .mp4"),
+         compare: str = typer.Option(None, "--compare", help="beside tiMe: teacher (the nearest train task's), "
+                                     "bcq_merged, batch_sac, oracle or random"),
+         every: int = typer.Option(1, "--every", help="with --video, a frame at every N-th step"),
+         device: str = DEVICE) -> None:
+    """Roll tiMe out zero-shot at any task value: a line per episode, and the rollout as a video."""
+    with one_line_errors():
+        played = bmrl_play.play(run, task, episodes, seed, video, compare, every, device)
+    for line in bmrl_play.summary(played, task):
+        console.print(escape(line), highlight=False)
+    if video is not None:
+        console.print(f"wrote {escape(str(video))}", highlight=False)
 
 
 @app.command("import")

@@ -453,6 +453,10 @@ class ZeroShotAgent:
         self.generator = torch.Generator(device=self.device).manual_seed(seed)  # candidate actions
         self.last_embedding: torch.Tensor | None = None
 
+    def reset(self) -> None:
+        """Empty every env's context: a new episode everywhere."""
+        self.context.zero_(), self.mask.zero_(), self.feature_sum.zero_(), self.seen.zero_()
+
     @torch.no_grad()
     def embedding(self) -> torch.Tensor:
         if self.whole_episode:

@@ -59,20 +59,23 @@ def evaluation_tasks(config: dict, tasks: list[float] | None = None) -> list[flo
 
 class EmbeddingLog:
     """tiMe's zero-shot agent, keeping every embedding it acts on (not the zero vector that opens
-    an episode), for the embedding-against-task figure."""
+    an episode) and the episode's step it acted at, for the embedding and identification figures."""
 
     def __init__(self, agent: tiMe.ZeroShotAgent):
-        self.agent, self.env_index, self.embeddings = agent, [], []
+        self.agent, self.env_index, self.embeddings, self.step = agent, [], [], []
+        self.steps = np.zeros(agent.n, dtype=np.int64)  # transitions seen in each env's episode
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         informed = self.agent.informed().cpu().numpy()
         actions = self.agent.act(obs)
         self.env_index.append(np.flatnonzero(informed))
         self.embeddings.append(self.agent.last_embedding.cpu().numpy()[informed])
+        self.step.append(self.steps[informed])
         return actions
 
-    def observe(self, *args) -> None:
-        self.agent.observe(*args)
+    def observe(self, obs, actions, rewards, next_obs, episode_over) -> None:
+        self.agent.observe(obs, actions, rewards, next_obs, episode_over)
+        self.steps = np.where(episode_over, 0, self.steps + 1)
 
 
 def split_of(task: float, config: dict) -> str:
@@ -239,7 +242,8 @@ def evaluate_tasks(run: Run, progress: Progress, tasks: list[float] | None = Non
     log = methods["tiMe"][0]
     if default_tasks and log.embeddings:
         run.write("eval/embeddings.npz", {"tasks": np.asarray(tasks), "task_index": np.concatenate(log.env_index),
-                                          "embeddings": np.concatenate(log.embeddings)})
+                                          "embeddings": np.concatenate(log.embeddings),
+                                          "step": np.concatenate(log.step)})
     return merged
 
 

@@ -244,6 +244,39 @@ def plot_embedding(run: Path, out: Path) -> Path | None:
     return save(fig, out / "embedding.png")
 
 
+def plot_identification(run: Path, out: Path, shown: int = 4) -> Path | None:
+    """tiMe naming its MDP as it acts: on up to ``shown`` unseen tasks (the test tasks, else the
+    sweep's), the task value that the embedding names (the fidelity file's linear probe) against the
+    step of the episode, the mean over the evaluation's episodes, the true value as a dashed line."""
+    config = json.loads((run / "config.json").read_text())
+    fidelity = load_json(run, "model/fidelity.json") or {}
+    logged = load_eval_arrays(run, "embeddings")
+    if "step" not in logged or "probe" not in fidelity:
+        return None
+    tasks = logged["tasks"]
+    unseen = [i for i, t in enumerate(tasks) if not np.isclose(t, config["train_tasks"]).any()]
+    tested = [i for i in unseen if np.isclose(tasks[i], config["test_tasks"]).any()] or unseen
+    if not tested:
+        return None
+    spread = np.linspace(0, len(tested) - 1, min(shown, len(tested))).round().astype(int)
+    tested = [tested[j] for j in np.unique(spread)]
+    named = logged["embeddings"] @ np.asarray(fidelity["probe"]["weights"]) + fidelity["probe"]["bias"]
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    for colour, i in enumerate(tested):
+        at = logged["task_index"] == i
+        steps = np.unique(logged["step"][at])
+        means = [named[at & (logged["step"] == step)].mean() for step in steps]
+        ax.plot(steps, means, color=f"C{colour}", lw=1.2, label=f"{config['parameter']} {tasks[i]:.4g}")
+        ax.axhline(tasks[i], color=f"C{colour}", ls="--", lw=0.8)
+    if logged["step"].max() > 100:
+        ax.set_xscale("log")
+    ax.set_xlabel("step of the episode (transitions in the context)")
+    ax.set_ylabel(f"{config['parameter']} named by the embedding")
+    ax.set_title("tiMe identifying unseen MDPs (dashed: the true value)")
+    ax.legend(fontsize=8)
+    return save(fig, out / "identification.png")
+
+
 def plot_distill_losses(run: Path, out: Path) -> Path | None:
     """Each loss term of Algorithm 1 over the distillation's updates (log scale), from
     curves/distill.csv, with the learning rate on a second axis."""
@@ -273,6 +306,6 @@ def make_plots(run: Path) -> list[Path]:
     out = run / "plots"
     out.mkdir(exist_ok=True)
     drawn = [plot(run, out) for plot in (plot_returns, plot_oracle_curves, plot_velocity_sweep, plot_parameter_sweep,
-                                         plot_embedding, plot_sac_curves, plot_trajectories, plot_batch_sac_value,
-                                         plot_distill_losses)]
+                                         plot_embedding, plot_identification, plot_sac_curves, plot_trajectories,
+                                         plot_batch_sac_value, plot_distill_losses)]
     return [p for p in drawn if p is not None]

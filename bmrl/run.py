@@ -267,8 +267,9 @@ class Run:
         return run
 
     @classmethod
-    def open(cls, path: Path, device: str = "auto") -> Run:
-        """An existing run folder, on this machine's ``device``."""
+    def open(cls, path: Path, device: str = "auto", lock: bool = True) -> Run:
+        """An existing run folder, on this machine's ``device``; ``lock=False`` for a reader that
+        writes nothing (it may read a folder that a running command holds)."""
         if not path.is_dir():
             raise BadInput(f"{path} is not a folder")
         config = read_config(path)
@@ -281,7 +282,8 @@ class Run:
         except BadInput as e:
             raise BadInput(f"{path}: {e}") from None
         run = cls(path, {**config, "device": host.resolve_device(device)})
-        run.lock()
+        if lock:
+            run.lock()
         run.done()
         return run
 

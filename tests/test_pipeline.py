@@ -48,7 +48,7 @@ def test_run_point_smoke_writes_every_output(smoke_run):
                                                           (line.split(",") for line in collect_curve)]
     assert all("value_estimate" in r for r in records if r["method"] == "batch_sac")
     for name in ("returns", "trajectories", "batch_sac_value", "sac_curves", "oracle_curves", "embedding",
-                 "distill_losses"):
+                 "identification", "distill_losses"):
         png = smoke_run / "plots" / f"{name}.png"
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     done = json.loads((smoke_run / "phases.json").read_text())
