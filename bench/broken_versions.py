@@ -1,4 +1,5 @@
-"""Each test of tests/test_core_maths.py against a deliberately broken version of the code it checks:
+"""The core-maths tests (tests/test_core_maths.py, the scores of tests/test_report.py) against a
+deliberately broken version of the code each checks:
 the line is replaced, the test run, the file restored. Every line printed should say FAILS.
 
     python bench/broken_versions.py
@@ -27,14 +28,22 @@ BROKEN = [  # (file, the right line, a broken one, the test that must catch it)
     ("bcq.py", 'cfg.gamma * (1 - batch["terminations"]) * next_value', "cfg.gamma * next_value", "closed_form"),
     ("sac.py", "torch.log(self.action_scale * (1 - squashed.pow(2)) + 1e-6)",
      "torch.log(1 - squashed.pow(2) + 1e-6)", "tanh_squashed"),  # the action scale's Jacobian left out
+    ("bmrl/report.py", "float(np.interp(r[\"task\"], xs, ys))",
+     "float(ys[np.abs(xs - r[\"task\"]).argmin()])", "differ_by_task"),  # the nearest teacher, not interpolated
+    ("bmrl/report.py", "return SplitScore(gains / margin if summed and margin > 1e-9 else None,",
+     "return SplitScore(float(np.mean(scores)) if scores else None,", "no_better_than_random"),  # mean, not ratio
+    ("bmrl/report.py", "for r in chosen if r[ratio_key] is None]", "for r in chosen if False]",
+     "no_better_than_random"),  # a left-out task not counted
 ]
+TEST_FILES = {"differ_by_task": "tests/test_report.py", "no_better_than_random": "tests/test_report.py"}
 for name, right, wrong, test in BROKEN:
     path = ROOT / name
     source = path.read_text()
     assert right in source, f"{name} no longer holds: {right}"
     path.write_text(source.replace(right, wrong))
     try:
-        result = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "tests/test_core_maths.py", "-k", test],
+        result = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x",
+                                 TEST_FILES.get(test, "tests/test_core_maths.py"), "-k", test],
                                 cwd=ROOT, capture_output=True, text=True)
         print("FAILS" if result.returncode else "PASSES (the test misses it)", f"{test}: {wrong[:80]}")
     finally:

@@ -29,25 +29,23 @@ from bmrl.run import Run  # noqa: E402
 METHODS = ("tiMe", "teacher", "batch_sac", "bcq_merged")
 
 
-def spread(values: list[float]) -> str:
-    """mean ± sample std (n) over the seeds."""
-    if not values:
-        return ""
-    std = f" ± {np.std(values, ddof=1):.2f}" if len(values) > 1 else ""
-    return f"{np.mean(values):.2f}{std} ({len(values)})"
-
-
 def run_figures(run: Run) -> dict:
-    """One run's scores per method: the mean over the test tasks against the oracle, its lowest test
-    cell, and the means against the teachers on the train tasks and the sweep."""
+    """One run's scores per method, each split's ratio of sums as ``bmrl report`` computes it: the
+    test tasks against the oracle (and the lowest test cell), the train tasks and the sweep against
+    the teachers; and what the per-task means leave out."""
     rows = report.score_rows(run.path)
     figures = {}
     for method in METHODS:
         mine = [r for r in rows if r["method"] == method]
-        test = [r["normalized"] for r in mine if r["normalized"] is not None  # the toy's test tasks are train tasks
-                and np.isclose(r["task"], run.config["test_tasks"]).any()]
-        figures[method] = {"test": float(np.mean(test)) if test else None, "lowest": min(test) if test else None,
-                           "train": report.split_mean(mine, "train"), "sweep": report.split_mean(mine, "sweep")}
+        test = report.split_score(mine, "test", "reference", run.config["test_tasks"])
+        cells = [r["normalized"] for r in mine if r["normalized"] is not None  # the toy's test tasks are train tasks
+                 and np.isclose(r["task"], run.config["test_tasks"]).any()]
+        figures[method] = {"test": test.ratio, "lowest": min(cells) if cells else None,
+                           "train": report.split_score(mine, "train").ratio,
+                           "sweep": report.split_score(mine, "sweep").ratio}
+    tiMe_rows = [r for r in rows if r["method"] == "tiMe"]
+    figures["left_out"] = report.left_out_note({split: report.split_score(tiMe_rows, split)
+                                                for split in ("train", "sweep")})
     done = run.done()
     figures["wall_min"] = sum(mark["wall_s"] for mark in done.values()) / 60
     figures["machines"] = sorted({mark.get("machine", "?") for mark in done.values()})
@@ -63,7 +61,7 @@ def family_section(family: str, runs: list[Run]) -> list[str]:
              "| method | test vs oracle | lowest test cell | train vs teachers | sweep vs teachers |",
              "| --- | --- | --- | --- | --- |"]
     for method in METHODS:
-        cells = [spread([f[method][key] for f in figures if f[method][key] is not None])
+        cells = [report.spread([f[method][key] for f in figures if f[method][key] is not None])
                  for key in ("test", "lowest", "train", "sweep")]
         if any(cells):
             lines.append(f"| {method} | " + " | ".join(cells) + " |")
@@ -74,7 +72,9 @@ def family_section(family: str, runs: list[Run]) -> list[str]:
               f"- CPU: {'; '.join(sorted({m for f in figures for m in f['machines']}))}",
               f"- commit: {', '.join(sorted(versions))}; precision {config['precision']}; "
               f"finished {', '.join(sorted({f['finished'] for f in figures}))}",
-              f"- command: `bmrl run {family} --mdps {config['mdps']} --seed S` (S = {', '.join(map(str, seeds))})", ""]
+              f"- command: `bmrl run {family} --mdps {config['mdps']} --seed S` (S = {', '.join(map(str, seeds))})"]
+    lines += [f"- seed {run.config['seed']}, tiMe's per-task means leave out: {f['left_out']}"
+              for run, f in zip(runs, figures) if f["left_out"]] + [""]
     return lines
 
 
@@ -97,9 +97,10 @@ def main(argv: list[str] | None = None) -> None:
     lines = ["# Results of the default presets", "",
              f"Written by `python bench/results.py` on {date.today().isoformat()} from "
              f"{len(args.runs)} run folder(s); nothing here is typed by hand. Each cell is the mean ± sample std "
-             "over seeds (n). normalized = (R - R_random) / (R_reference - R_random); the reference is the oracle "
-             "(SAC from scratch on that task) for the test tasks, the teachers' return (interpolated between "
-             "train tasks) for train and sweep.", ""]
+             "over seeds (n). A split's score is its ratio of sums, Σ(R - R_random) / Σ(R_reference - R_random) "
+             "over its tasks; the reference is the oracle (SAC from scratch on that task) for the test tasks, the "
+             "teachers' return (interpolated between train tasks) for train and sweep; the lowest test cell is "
+             "one task's (R - R_random) / (R_oracle - R_random).", ""]
     for family, runs in by_family.items():
         lines += family_section(family, runs)
     missing = [family for family in envs.FAMILIES if family not in by_family]

@@ -81,6 +81,25 @@ def env_family(env_id: str, parameter: str | None, train: list[float] | None,
     return envs.Family(env_id, env_id, parameter, min(every), max(every), len(train), int(length), tuple(test))
 
 
+# The paper's toy tests on its three train goals (identification, not generalization): the one family
+# whose test tasks are its train tasks by design.
+TESTS_ON_TRAIN = {"point"}
+
+
+def refuse_test_on_train(fam: envs.Family, train: list[float], test: list[float]) -> None:
+    """A test task is an MDP held out of training: one within 1e-6 of the interval's width of a train
+    task is BadInput (the toy excepted)."""
+    if fam.name in TESTS_ON_TRAIN or not train:
+        return
+    width = max(fam.high - fam.low, 1e-12)
+    for task in test:
+        nearest = min(train, key=lambda t: abs(t - task))
+        if abs(nearest - task) <= 1e-6 * width:
+            raise BadInput(f"test task {task:g} is also a train task (MDP {train.index(nearest)} of {len(train)}): a "
+                           "test MDP must be held out of training; choose other train or test tasks (--mdps, "
+                           "--tasks, --test-tasks, or the datasets imported)")
+
+
 def file_name(family: str) -> str:
     """A family's name as part of a file or dataset name: an env id may hold ``/`` and ``:``."""
     return "".join(c if c.isalnum() or c in "-_." else "-" for c in family)

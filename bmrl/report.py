@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import zipfile
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -72,7 +73,9 @@ def score_rows(run: Path) -> list[dict]:
     from scratch on that task) where the run has one, else the task's own teacher;
     sweep tasks have neither and get no score. ``vs_teachers`` is the score against the teachers'
     return at that task (``teacher_references``), on every task inside the train tasks' span where
-    the teachers beat random by at least ``TEACHER_FLOOR`` of their median margin.
+    the teachers beat random by at least ``TEACHER_FLOOR`` of their median margin; ``unscored``
+    says why a task inside a split has none. Each row keeps the returns its scores divide
+    (``random_return``, ``reference_return``, ``teachers_return``) for the ratio of sums.
     Where an oracle task has no teacher of its own, a "teacher" row marked ``interpolated`` holds
     that interpolated return, scored against the oracle: the ceiling that a distillation which
     kept everything of its teachers would reach there."""
@@ -87,17 +90,28 @@ def score_rows(run: Path) -> list[dict]:
         key = round(record["task"], 9)
         random = by_key.get(("random", key))
         reference = by_key.get(("oracle", key)) or by_key.get(("teacher", key))
-        score = vs_teachers = None
+        score = vs_teachers = unscored = None
         if random and reference:
             score = normalized_score(record["return_mean"], random["return_mean"], reference["return_mean"])
-        if random and key in teachers and teachers[key] - random["return_mean"] >= floor:
+        if not random:
+            unscored = "no random return"
+        elif key not in teachers:
+            unscored = "outside the train tasks' span"
+        elif teachers[key] - random["return_mean"] < floor:
+            unscored = f"teachers within {TEACHER_FLOOR:g} of their median margin over random"
+        else:
             vs_teachers = normalized_score(record["return_mean"], random["return_mean"], teachers[key])
         rows.append({**record, "normalized": score, "reference": reference["method"] if reference else None,
-                     "vs_teachers": vs_teachers})
+                     "vs_teachers": vs_teachers, "unscored": unscored,
+                     "random_return": random["return_mean"] if random else None,
+                     "reference_return": reference["return_mean"] if reference else None,
+                     "teachers_return": teachers.get(key)})
         if record["method"] == "oracle" and ("teacher", key) not in by_key and key in teachers and random:
             rows.append({"method": "teacher", "task": record["task"], "split": record["split"], "interpolated": True,
                          "return_mean": teachers[key], "return_std": 0.0, "reference": "oracle", "vs_teachers": 1.0,
-                         "normalized": normalized_score(teachers[key], random["return_mean"], record["return_mean"])})
+                         "normalized": normalized_score(teachers[key], random["return_mean"], record["return_mean"]),
+                         "unscored": None, "random_return": random["return_mean"],
+                         "reference_return": record["return_mean"], "teachers_return": teachers[key]})
     rank = {m: i for i, m in enumerate(METHOD_ORDER)}
     return sorted(rows, key=lambda r: (rank.get(r["method"], len(rank)), r["task"]))
 
@@ -126,35 +140,82 @@ def seed_scores(runs: list[Path], tasks: list[float]) -> dict[str, dict[float, l
     return dict(sorted(scores.items(), key=lambda item: rank.get(item[0], len(rank))))
 
 
-NORMALIZED = ("normalized = (R - R_random) / (R_reference - R_random); vs teachers: the reference is the "
-              "teachers' return, interpolated between neighbouring train tasks (none where the teachers beat "
-              f"random by less than {TEACHER_FLOOR:g} of their median margin)")
+NORMALIZED = ("normalized = (R - R_random) / (R_reference - R_random); a split's score: the ratio of sums "
+              "Σ(R - R_random) / Σ(R_ref - R_random) over its tasks / the mean of the per-task ratios; vs "
+              "teachers: the reference is the teachers' return, interpolated between neighbouring train tasks "
+              f"(no per-task ratio where the teachers beat random by less than {TEACHER_FLOOR:g} of their median "
+              "margin: such a task is left out of the mean, not of the ratio of sums, and counted)")
 
 
-def split_mean(rows: list[dict], split: str) -> float | None:
-    """The mean score against the teachers over one split's tasks (None if none has one)."""
-    scores = [r["vs_teachers"] for r in rows if r["split"] == split and r["vs_teachers"] is not None]
-    return float(np.mean(scores)) if scores else None
+@dataclass
+class SplitScore:
+    """A split's score for one method: the ratio of sums over every task with a reference (``n`` of
+    them), the mean of the per-task ratios over those with one, and the tasks left out with why."""
+
+    ratio: float | None
+    mean: float | None
+    n: int
+    left_out: list[tuple[float, str]]
+
+    def cell(self) -> str:
+        if self.ratio is None:
+            return ""
+        return f"{self.ratio:.2f} / {self.mean:.2f}" if self.mean is not None else f"{self.ratio:.2f} / -"
+
+
+def split_score(rows: list[dict], split: str, against: str = "teachers", tasks: list[float] | None = None
+                ) -> SplitScore:
+    """One method's score over a split's tasks (or over ``tasks``): against the interpolated
+    teachers (``vs_teachers``), or against each task's reference (``normalized``: the oracle on
+    a test task)."""
+    ratio_key, reference_key = ("vs_teachers", "teachers_return") if against == "teachers" else (
+        "normalized", "reference_return")
+    chosen = [r for r in rows if (r["split"] == split if tasks is None else np.isclose(r["task"], tasks).any())]
+    summed = [r for r in chosen if r["random_return"] is not None and r[reference_key] is not None]
+    left_out = [(r["task"], r["unscored"] if against == "teachers" else "no reference")
+                for r in chosen if r[ratio_key] is None]
+    gains = sum(r["return_mean"] - r["random_return"] for r in summed)
+    margin = sum(r[reference_key] - r["random_return"] for r in summed)
+    scores = [r[ratio_key] for r in chosen if r[ratio_key] is not None]
+    return SplitScore(gains / margin if summed and margin > 1e-9 else None,
+                      float(np.mean(scores)) if scores else None, len(summed), left_out)
+
+
+def left_out_note(scores: dict[str, SplitScore]) -> str:
+    """What the per-task means leave out, split by split: '' when nothing."""
+    notes = []
+    for split, score in scores.items():
+        if score.left_out:
+            whys = {why for _, why in score.left_out}
+            notes.append(f"{split}: {len(score.left_out)} task(s) left out of the mean "
+                         f"({', '.join(f'{t:.4g}' for t, _ in score.left_out)}; {'; '.join(sorted(whys))})")
+    return "; ".join(notes)
 
 
 def results_table(run: Path, config: dict) -> Table:
-    """Per method: return (normalized) on each test task, the mean normalized score over them, and
-    the mean return over the train tasks and over the unseen sweep."""
+    """Per method: return (normalized) on each test task, the test split's score against the
+    oracle, the mean return over the train tasks and over the unseen sweep, and their scores
+    against the teachers (ratio of sums / mean of ratios); what a mean leaves out, in the caption."""
     rows = score_rows(run)
     references = {row["reference"] for row in rows if row["split"] != "sweep" and row["reference"]}
+    tiMe_rows = [r for r in rows if r["method"] == "tiMe"]
+    left_out = left_out_note({"test": split_score(tiMe_rows, "test", "reference", config["test_tasks"]),
+                              **{split: split_score(tiMe_rows, split) for split in ("train", "sweep")}})
     table = Table(title=f"zero-shot returns: {run.name}", box=box.SIMPLE_HEAD,
-                  caption=f"return (normalized); {NORMALIZED}, reference: "
+                  caption=f"return (normalized); {NORMALIZED}; reference: "
                           f"{' or '.join(sorted(references)) or 'none yet'}"
                           + ("; teacher on a test task: interpolated, what a distillation that kept everything "
-                             "would earn" if any(r.get("interpolated") for r in rows) else ""))
+                             "would earn" if any(r.get("interpolated") for r in rows) else "")
+                          + (f"; tiMe's {left_out}" if left_out else "; no task left out of a mean")
+                          + "; sp: a test task's distance to the nearest train task, in train-task spacings")
     table.add_column("method")
     for task in config["test_tasks"]:
-        table.add_column(f"test {task:.4g}", justify="right")
-    for column in ("test normalized", "train return", "sweep return", "train vs teachers", "sweep vs teachers"):
+        table.add_column(f"test {task:.4g}\n{spacings_from_train(task, config['train_tasks']):.2f} sp", justify="right")
+    for column in ("test vs reference", "train return", "sweep return", "train vs teachers", "sweep vs teachers"):
         table.add_column(column, justify="right")
     for method in dict.fromkeys(r["method"] for r in rows):  # score_rows gives the report's order
         mine = [r for r in rows if r["method"] == method]
-        cells, scores = [], []
+        cells = []
         for task in config["test_tasks"]:
             row = next((r for r in mine if np.isclose(r["task"], task)), None)
             if row is None:
@@ -162,43 +223,55 @@ def results_table(run: Path, config: dict) -> Table:
             elif row["normalized"] is None:
                 cells.append(f"{row['return_mean']:.1f}")
             else:
-                scores.append(row["normalized"])
                 cells.append(f"{row['return_mean']:.1f} ({row['normalized']:.2f})")
         means = [np.mean([r["return_mean"] for r in mine if r["split"] == split]) if
                  any(r["split"] == split for r in mine) else None for split in ("train", "sweep")]
-        versus = [split_mean(mine, split) for split in ("train", "sweep")]
-        table.add_row(method, *cells, f"{np.mean(scores):.2f}" if scores else "",
+        table.add_row(method, *cells, split_score(mine, "test", "reference", config["test_tasks"]).cell(),
                       *("" if m is None else f"{m:.1f}" for m in means),
-                      *("" if v is None else f"{v:.2f}" for v in versus))
+                      *(split_score(mine, split).cell() for split in ("train", "sweep")))
     return table
 
 
+def spacings_from_train(task: float, train: list[float]) -> float:
+    """How far ``task`` lies from the nearest train task, in train-task spacings (the median gap)."""
+    gaps = np.diff(np.sort(train))
+    spacing = float(np.median(gaps)) if len(gaps) else 1.0
+    return float(np.abs(np.asarray(train) - task).min()) / spacing if spacing > 0 else float("nan")
+
+
+def spread(values: list[float] | None) -> str:
+    """mean ± sample std (n) over runs."""
+    if not values:
+        return ""
+    std = f" ± {np.std(values, ddof=1):.2f}" if len(values) > 1 else ""
+    return f"{np.mean(values):.2f}{std} ({len(values)})"
+
+
 def seed_table(runs: list[Path], config: dict) -> Table:
-    """Normalized score per method and test task, mean ± std over the given runs (seeds) of the
-    family of ``config`` (one of theirs)."""
+    """Normalized score per method and test task, and each split's ratio of sums, mean ± sample
+    std (n) over the given runs (seeds) of the family of ``config`` (one of theirs)."""
     tasks = config["test_tasks"]
     scores = seed_scores(runs, tasks)
     table = Table(title=f"normalized zero-shot score over {len(runs)} runs ({config['family']})",
-                  box=box.SIMPLE_HEAD, caption=f"mean ± std over runs; {NORMALIZED}")
+                  box=box.SIMPLE_HEAD, caption=f"mean ± sample std (n runs) over runs; a split: its ratio of sums "
+                                               f"in each run; {NORMALIZED}")
     table.add_column("method")
     for task in tasks:
         table.add_column(f"test {task:.4g}", justify="right")
-    table.add_column("train vs teachers", justify="right")
-    table.add_column("sweep vs teachers", justify="right")
-    table.add_column("runs", justify="right")
+    for column in ("test vs reference", "train vs teachers", "sweep vs teachers"):
+        table.add_column(column, justify="right")
     versus: dict[tuple[str, str], list[float]] = {}
     for run in runs:
         rows = score_rows(run)
         for method in scores:
-            for split in ("train", "sweep"):
-                value = split_mean([r for r in rows if r["method"] == method], split)
-                if value is not None:
-                    versus.setdefault((method, split), []).append(value)
-    spread = lambda v: f"{np.mean(v):.2f} ± {np.std(v):.2f}" if v else ""  # noqa: E731
+            mine = [r for r in rows if r["method"] == method]
+            for split, score in (("test", split_score(mine, "test", "reference", tasks)),
+                                 ("train", split_score(mine, "train")), ("sweep", split_score(mine, "sweep"))):
+                if score.ratio is not None:
+                    versus.setdefault((method, split), []).append(score.ratio)
     for method, per_task in scores.items():
-        cells = [spread(per_task.get(t)) for t in tasks]
-        table.add_row(method, *cells, *(spread(versus.get((method, split))) for split in ("train", "sweep")),
-                      str(max(len(v) for v in per_task.values())))
+        table.add_row(method, *(spread(per_task.get(t)) for t in tasks),
+                      *(spread(versus.get((method, split))) for split in ("test", "train", "sweep")))
     return table
 
 
@@ -355,22 +428,34 @@ def failure_split(returns: list[float], random: list[float], teacher: list[float
 
 
 def diagnosis_table(run: Path) -> Table | None:
-    """Which part of tiMe loses the return: rollouts on the train tasks with parts swapped."""
+    """Which part of tiMe loses the return: rollouts on the train tasks with parts swapped, each
+    scored against the teachers as the results table scores a split."""
     diagnosis = load_json(run, "eval/diagnosis.json")
     if diagnosis is None:
         return None
+    by_policy = {row["policy"]: np.asarray(row["returns"]) for row in diagnosis["rows"]}
+    random, margin = by_policy["random"], by_policy["teacher"] - by_policy["random"]
+    kept = margin >= TEACHER_FLOOR * np.median(margin)
+    left_out = [f"{task:.4g}" for task, keep in zip(diagnosis["tasks"], kept) if not keep]
     table = Table(title=f"diagnosis on the {len(diagnosis['tasks'])} train tasks: {run.name}", box=box.SIMPLE_HEAD,
-                  caption="vs teacher = (R - R_random) / (R_teacher - R_random) per task, then the mean; failed: "
-                          "share of tasks below halfway from R_random to R_teacher; the rest: vs teacher on the others")
+                  caption="vs teacher: Σ(R - R_random) / Σ(R_teacher - R_random) over the tasks / the mean of the "
+                          "per-task ratios"
+                          + (f" ({len(left_out)} task(s) left out of the mean, {', '.join(left_out)}: teachers within "
+                             f"{TEACHER_FLOOR:g} of their median margin over random)" if left_out else "")
+                          + "; failed: share of tasks below halfway from R_random to R_teacher; the rest: the mean "
+                          "vs teacher on the others")
     for column in ("policy", "candidates from", "ranked by", "embedding", "train return", "vs teacher",
                    "failed", "the rest", "velocity"):
         table.add_column(column, justify="left" if column in ("policy", "candidates from", "ranked by",
                                                               "embedding") else "right")
-    by_policy = {row["policy"]: row["returns"] for row in diagnosis["rows"]}
     for row in diagnosis["rows"]:
+        returns = np.asarray(row["returns"])
+        ratio = (returns - random).sum() / margin.sum() if margin.sum() > 1e-9 else None
+        mean = float(((returns - random)[kept] / margin[kept]).mean()) if kept.any() else None
+        versus = SplitScore(ratio, mean, len(returns), []).cell()
         failed, rest = failure_split(row["returns"], by_policy["random"], by_policy["teacher"])
         table.add_row(row["policy"], row["proposer"], row["ranker"], row["embedding"], f"{row['return_mean']:.1f}",
-                      f"{row['vs_teacher']:.2f}", f"{failed:.2f}", "" if rest is None else f"{rest:.2f}",
+                      versus, f"{failed:.2f}", "" if rest is None else f"{rest:.2f}",
                       f"{row['mean_velocity']:.2f}" if "mean_velocity" in row else "")
     return table
 

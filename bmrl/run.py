@@ -34,7 +34,7 @@ import tiMe
 from bmrl import cluster
 from bmrl import machine as host
 from bmrl.errors import BadInput, cannot_write, checked
-from bmrl.families import MAX_MDPS, env_family, family_of, file_name, parse_tasks
+from bmrl.families import MAX_MDPS, env_family, family_of, file_name, parse_tasks, refuse_test_on_train
 from bmrl.presets import GROUP_SEED_STRIDE, PRESETS, SEED_OFFSETS, phase_settings
 from bmrl.progress import Progress
 
@@ -241,6 +241,7 @@ class Run:
             "device": device, "versions": host.versions(), "phases": phase_settings(preset, family, precision),
             **(extra or {}),
         }
+        refuse_test_on_train(fam, config["train_tasks"], config["test_tasks"])
         if "imported" in config:  # the order of someone else's data says nothing of when it was gathered
             config["phases"]["extract"]["recent_fraction"] = 1.0
         if out.exists() and not out.is_dir():

@@ -72,6 +72,7 @@ def test_default_test_tasks_lie_between_train_tasks():
     (("--env-id", "user_env:Drift-v0", "--tasks", "0,0.1"), "--env-id needs --task-kwarg"),
     ((*DRIFT, "--tasks", "0,x"), "takes numbers"),
     ((*DRIFT, "--tasks", "0,0.1,0"), "gives 0 twice"),
+    ((*DRIFT, "--tasks", "0,0.1", "--test-tasks", "0.05,0.1"), "test task 0.1 is also a train task"),
     ((*DRIFT, "--tasks", "0,0.1", "--mdps", "3"), "--mdps 3"),
     (("point", *DRIFT, "--tasks", "0,0.1"), "not both"),
     (("point", "--tasks", "0,0.1"), "go with --env-id"),

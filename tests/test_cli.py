@@ -74,6 +74,10 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, point_run):
     assert_bad_input(invoke("collect", "point", "--preset", "huge"), "unknown preset")
     assert_bad_input(invoke("collect", "point", "--seed", "-1"), "--seed must be in")
     assert_bad_input(invoke("collect", "point", "--precision", "fp16"), "unknown precision")
+    # 48 MDPs 0.05 apart put every test task of hopper's (0.2, 1.1, 2.0) on a train task
+    assert_bad_input(invoke("collect", "hopper", "--mdps", "48", "--out", tmp_path / "h48"),
+                     "test task 0.2 is also a train task (MDP 4 of 48)")
+    assert not (tmp_path / "h48").exists()
     # a folder that holds something else is left alone
     other = tmp_path / "other"
     other.mkdir()

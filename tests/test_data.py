@@ -8,7 +8,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
-from helpers import KEYS, assert_bad_input, invoke, random_walks
+from helpers import KEYS, assert_bad_input, invoke, random_batches, random_walks
 
 import envs
 import sac
@@ -233,6 +233,9 @@ def test_refused_buffer_folders(walks, tmp_path):
     refused("task keyword is 'goal_angle'", parameter="target_velocity")
     refused("outside point's interval", tasks=[0.0, 1.2, 5.0])
     refused("needs (150, 2)", batches=[{**w, "obs": np.c_[w["obs"], w["obs"]]} for w in walks])
+    hopper = random_batches(2, 50, 11, 3)  # MDPs at target velocities 0.2 (a test task of hopper's) and 1.0
+    refused("test task 0.2 is also a train task", batches=hopper, tasks=[0.2, 1.0], family="hopper",
+            parameter="target_velocity")
     folder = refused("names 'task_09.npz'", files={"task_00.npz": 0.0, "task_09.npz": 1.0})
     (folder / "task_00.npz").write_bytes(b"not a zip")
     assert_bad_input(invoke("import", folder, "--out", tmp_path / "run"), "task_00.npz: not a readable batch")

@@ -92,7 +92,14 @@ def test_a_task_whose_teacher_is_no_better_than_random_gets_no_score_against_it(
     get = {(r["method"], r["task"]): r for r in report.score_rows(run)}
     assert get[("tiMe", TRAIN[1])]["vs_teachers"] is None  # 200 / 5 = 40 would swamp the mean
     assert get[("tiMe", TRAIN[0])]["vs_teachers"] == pytest.approx(180 / 200)
-    assert report.split_mean([get[("tiMe", t)] for t in TRAIN], "train") == pytest.approx(0.9)
+    score = report.split_score([get[("tiMe", t)] for t in TRAIN], "train")
+    assert score.mean == pytest.approx(0.9)  # the other two tasks
+    assert score.ratio == pytest.approx((180 + 200 + 180) / (200 + 5 + 200))  # the ratio of sums drops nothing
+    assert score.n == 3 and [task for task, _ in score.left_out] == [TRAIN[1]]  # and the mean's drop is counted
+    assert "median margin" in score.left_out[0][1]
+    result = invoke("report", run)
+    assert result.exit_code == 0, result.output
+    assert "1.38 / 0.90" in result.output and "train: 1 task(s) left out of the mean (1;" in result.output
 
 
 def test_report_draws_every_figure_from_the_files_alone(tmp_path):
@@ -111,7 +118,7 @@ def test_report_command_tables_one_run_and_several(tmp_path):
     result = invoke("report", *runs)
     assert result.exit_code == 0, result.output
     assert "-100.0 (0.67)" in result.output  # one run: return (normalized) per test task
-    assert "0.50 ± 0.17" in result.output  # over runs: tiMe at 0.5 is 0.67 and 0.33
+    assert "0.50 ± 0.24 (2)" in result.output  # over runs: tiMe at 0.5 is 0.67 and 0.33 (sample std, n)
     (tmp_path / "a" / "eval" / "embeddings.npz").write_bytes(b"not an npz")
     result = invoke("report", tmp_path / "a")
     assert result.exit_code == 2 and "not a readable embeddings file" in result.output
@@ -123,11 +130,26 @@ def test_every_task_in_the_train_span_is_scored_against_the_interpolated_teacher
     assert get[("tiMe", 1.0)]["vs_teachers"] == pytest.approx(180 / 200)  # a train task: its own teacher
     assert get[("tiMe", 0.25)]["vs_teachers"] == pytest.approx(140 / 170)  # teachers -40 at 0 and 1, random -210
     assert get[("batch_sac", 1.5)]["vs_teachers"] == pytest.approx(50 / 160)
-    assert report.split_mean([get[("tiMe", t)] for t in TRAIN], "train") == pytest.approx(0.9)
+    assert report.split_score([get[("tiMe", t)] for t in TRAIN], "train").ratio == pytest.approx(540 / 600)
     # and the interpolated teachers themselves against the oracle: the ceiling the data gives tiMe
     assert get[("teacher", 0.5)]["interpolated"] and not get[("teacher", 1.0)].get("interpolated")
     assert get[("teacher", 0.5)]["normalized"] == pytest.approx(160 / 150)  # teacher -40, oracle -50, random -200
     assert ("teacher", 0.25) not in get  # a sweep task has no oracle to score it against
+
+
+def test_the_sweep_s_reference_follows_teachers_whose_returns_differ_by_task(tmp_path):
+    run = fabricated_run(tmp_path / "run")
+    records = json.loads((run / "eval" / "results.json").read_text())
+    for r in records:
+        if r["method"] == "teacher":
+            r["return_mean"] = {0.0: -40.0, 1.0: -100.0, 2.0: -10.0}[r["task"]]
+    (run / "eval" / "results.json").write_text(json.dumps(records))
+    get = {(r["method"], r["task"]): r for r in report.score_rows(run)}
+    # 0.25 lies a quarter of the way from task 0 (-40) to task 1 (-100): -55; random -210, tiMe -70
+    assert get[("tiMe", 0.25)]["teachers_return"] == pytest.approx(-55.0)
+    assert get[("tiMe", 0.25)]["vs_teachers"] == pytest.approx(140 / 155)
+    # test 1.5, halfway from task 1 (-100) to task 2 (-10): -55; random -200, batch_sac -150
+    assert get[("batch_sac", 1.5)]["vs_teachers"] == pytest.approx(50 / 145)
 
 
 def test_failure_split_separates_stalled_tasks_from_the_rest(tmp_path):
