@@ -108,6 +108,8 @@ TASK_KWARG = typer.Option(None, "--task-kwarg", help="with --env-id: the keyword
 TASKS = typer.Option(None, "--tasks", help="with --env-id: its train values, 8,9.5,11")
 TEST_TASKS = typer.Option(None, "--test-tasks", help="with --env-id: its test values (default: between train values)")
 GROUPS = typer.Option(1, "--groups", help="per-MDP phases in G groups of MDPs, a seed each")
+VALIDATION = typer.Option(0, "--validation-mdps", help="K train MDPs (evenly spaced, not the ends) held out of the "
+                          "distillation and the baselines; their teachers score tiMe there")
 ENGINE = typer.Option("serial", "--engine", help="serial or ray (BMRL_RAY_CPUS, _GPUS, _RETRIES: what a task reserves)")
 RAY_ADDRESS = typer.Option(None, "--ray-address", help="a Ray cluster (default: RAY_ADDRESS, else a local Ray)")
 EPISODES = typer.Option(None, help="episodes per task (default: the preset's)")
@@ -147,7 +149,8 @@ def collect_command(ctx: typer.Context, family: str = typer.Argument(None, help=
                     preset: str = PRESET, seed: int = SEED, device: str = DEVICE, precision: str = PRECISION,
                     out: Path = OUT, checkpoint_every: float = CHECKPOINT_EVERY, env_id: str = ENV_ID,
                     task_kwarg: str = TASK_KWARG, tasks: str = TASKS, test_tasks: str = TEST_TASKS,
-                    groups: int = GROUPS, engine: str = ENGINE, ray_address: str = RAY_ADDRESS) -> None:
+                    groups: int = GROUPS, validation_mdps: int = VALIDATION, engine: str = ENGINE,
+                    ray_address: str = RAY_ADDRESS) -> None:
     """Phase 0: train SAC online on each train MDP and keep its replay buffer as the data."""
     with one_line_errors():
         if family is None and env_id is None:
@@ -227,12 +230,12 @@ def run(
     checkpoint_every: float = CHECKPOINT_EVERY,
     with_oracle: bool = typer.Option(True, "--oracle/--no-oracle", help="train the oracle that normalizes scores"),
     env_id: str = ENV_ID, task_kwarg: str = TASK_KWARG, tasks: str = TASKS, test_tasks: str = TEST_TASKS,
-    groups: int = GROUPS, engine: str = ENGINE, ray_address: str = RAY_ADDRESS,
+    groups: int = GROUPS, validation_mdps: int = VALIDATION, engine: str = ENGINE, ray_address: str = RAY_ADDRESS,
 ) -> None:
     """The whole pipeline: collect, extract, distill, oracle, evaluate, diagnose, report."""
     with one_line_errors():
         folder = pipeline(ctx, [phase for phase in PHASES if with_oracle or phase is not oracle],
-                          given(ctx, "mdps", "preset", "seed", "precision", "groups"))
+                          given(ctx, "mdps", "preset", "seed", "precision", "groups", "validation_mdps"))
         paths = checked(plots.make_plots, folder.path)
         print_tables(folder)
     console.print("wall time: " + ", ".join(f"{p} {v['wall_s']:.0f} s" for p, v in folder.done().items()))

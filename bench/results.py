@@ -27,6 +27,7 @@ from bmrl.errors import BadInput  # noqa: E402
 from bmrl.run import Run  # noqa: E402
 
 METHODS = ("tiMe", "teacher", "batch_sac", "bcq_merged")
+SPLITS = ("train", "validation", "sweep")
 
 
 def run_figures(run: Run) -> dict:
@@ -41,11 +42,9 @@ def run_figures(run: Run) -> dict:
         cells = [r["normalized"] for r in mine if r["normalized"] is not None  # the toy's test tasks are train tasks
                  and np.isclose(r["task"], run.config["test_tasks"]).any()]
         figures[method] = {"test": test.ratio, "lowest": min(cells) if cells else None,
-                           "train": report.split_score(mine, "train").ratio,
-                           "sweep": report.split_score(mine, "sweep").ratio}
+                           **{split: report.split_score(mine, split).ratio for split in SPLITS}}
     tiMe_rows = [r for r in rows if r["method"] == "tiMe"]
-    figures["left_out"] = report.left_out_note({split: report.split_score(tiMe_rows, split)
-                                                for split in ("train", "sweep")})
+    figures["left_out"] = report.left_out_note({split: report.split_score(tiMe_rows, split) for split in SPLITS})
     done = run.done()
     figures["wall_min"] = sum(mark["wall_s"] for mark in done.values()) / 60
     figures["machines"] = sorted({mark.get("machine", "?") for mark in done.values()})
@@ -57,12 +56,15 @@ def family_section(family: str, runs: list[Run]) -> list[str]:
     config = runs[0].config
     figures = [run_figures(run) for run in runs]
     seeds = sorted(run.config["seed"] for run in runs)
-    lines = [f"## {family}, {config['mdps']} MDPs", "",
-             "| method | test vs oracle | lowest test cell | train vs teachers | sweep vs teachers |",
-             "| --- | --- | --- | --- | --- |"]
+    held = [split for split in SPLITS if any(f[m][split] is not None for f in figures for m in METHODS)]
+    validation = config.get("validation_tasks")
+    title = f"## {family}, {config['mdps']} MDPs"
+    title += f", {len(validation)} of them validation MDPs held out of training" if validation else ""
+    header = ["test vs oracle", "lowest test cell", *(f"{split} vs teachers" for split in held)]
+    lines = [title, "", "| method | " + " | ".join(header) + " |", "| --- " * (len(header) + 1) + "|"]
     for method in METHODS:
         cells = [report.spread([f[method][key] for f in figures if f[method][key] is not None])
-                 for key in ("test", "lowest", "train", "sweep")]
+                 for key in ("test", "lowest", *held)]
         if any(cells):
             lines.append(f"| {method} | " + " | ".join(cells) + " |")
     walls = [f["wall_min"] for f in figures]

@@ -227,7 +227,8 @@ def diagnosis(run: Run, model: tiMe.TiMe, teachers: tiMe.Teachers, batches: list
                else f"its last {model.config.recent_context_size}")
     policies["tiMe as tested"] = (own, "Q_S", f"zero, then {context}", tiMe.ZeroShotAgent(model, teachers.k, seed))
     policies["random"] = ("uniform", "", "", random_policy(rng, max_action, act_dim))
-    env_kwargs = [{config["parameter"]: t} for t in config["train_tasks"]]
+    tasks = [config["train_tasks"][k] for k in run.distilled_rows]
+    env_kwargs = [{config["parameter"]: t} for t in tasks]
     bar = progress.bar("diagnose", len(policies))
     results = {}
     for name, (*_, policy) in policies.items():
@@ -245,14 +246,14 @@ def diagnosis(run: Run, model: tiMe.TiMe, teachers: tiMe.Teachers, batches: list
         if "mean_velocity" in results[name]:
             row["mean_velocity"] = float(results[name]["mean_velocity"].mean())
         table.append(row)
-    result = {"tasks": config["train_tasks"], "episodes": episodes, "rows": table,
+    result = {"tasks": tasks, "episodes": episodes, "rows": table,
               "acting": acting(model)}
     if teachers.is_bcq:
         first = {name: results[name]["returns"][:, 0] for name in ("teacher", "tiMe as tested", "random")}
         failed = first["tiMe as tested"] < (first["teacher"] + first["random"]) / 2
         result["fidelity_at_visits"] = fidelity_at_visits(
             model, teachers, batches, held_out, {name: results[name]["trajectories"] for name in first},
-            failed, config["train_tasks"], seed)
+            failed, tasks, seed)
     return result
 
 
@@ -298,7 +299,7 @@ def diagnose(run: Run, progress: Progress, episodes: int | None = None) -> None:
         return
     batches = run.distilled_batches(progress)
     model = run.model()
-    teachers = run.teachers()
+    teachers = run.teachers(run.distilled_rows)
     train, held_out = split_holdout(batches, model.config.holdout_fraction, run.seed("distill"))
     result = diagnosis(run, model, teachers, train, held_out, progress, checked_episodes(episodes, run.config))
     run.folder("eval")

@@ -79,6 +79,8 @@ class EmbeddingLog:
 
 
 def split_of(task: float, config: dict) -> str:
+    if any(np.isclose(task, config.get("validation_tasks", []))):
+        return "validation"  # a train MDP with data and a teacher, held out of the distillation
     if any(np.isclose(task, config["train_tasks"])):
         return "train"
     return "test" if any(np.isclose(task, config["test_tasks"])) else "sweep"
@@ -168,7 +170,7 @@ def evaluation_methods(run: Run, tasks: list[float], seed: int) -> tuple[dict, s
     model = run.model()
     teachers = run.teachers()
     batch_sac_agent = run.weights("Batch SAC baseline", "baselines/batch_sac.safetensors", sac.load_agent, 1)
-    seen = [t for t in tasks if split_of(t, config) == "train"]
+    seen = [t for t in tasks if split_of(t, config) in ("train", "validation")]
     seen_rows = rows_of(seen, config["train_tasks"])
     rng = np.random.default_rng(seed)
     methods = {

@@ -10,12 +10,12 @@ from datetime import datetime
 from pathlib import Path
 
 import numpy as np
-import torch
 
 import bcq
 import sac
 import tiMe
 from bmrl import cluster
+from bmrl.batched import merge_agents, select_agents
 from bmrl.diagnostics import diagnose, fidelity, split_holdout
 from bmrl.errors import BadInput, checked
 from bmrl.evaluation import NO_ENV, MemorylessPolicy, checked_episodes, evaluate, evaluate_tasks, run_episodes
@@ -96,46 +96,6 @@ def group_seed(run: Run, name: str, group: int) -> int:
     """Group g's seed: its phase's plus g strides. Group 0's is the phase's own, so one group is the
     run without groups, seed for seed."""
     return run.seed(name) + run.config["group_seed_stride"] * group
-
-
-def batched_like(agent: torch.nn.Module, k: int) -> torch.nn.Module:
-    """A fresh batched agent of ``agent``'s kind, sizes and config with ``k`` agents."""
-    if isinstance(agent, bcq.BCQ):
-        return bcq.BCQ(k, agent.obs_dim, agent.act_dim, agent.max_action, agent.config)
-    scale, bias = agent.actor.action_scale.cpu().numpy(), agent.actor.action_bias.cpu().numpy()
-    return sac.SAC(k, agent.obs_dim, agent.act_dim, bias - scale, bias + scale, agent.config)
-
-
-def per_agent(tensor: torch.Tensor, k: int) -> torch.Tensor:
-    """A batched agent's tensor as [members, k, ...]: one of K rows (agent k at row k) as [1, K, ...],
-    one of 2K (the twin critics, member q * K + k) as [2, K, ...]."""
-    return tensor.view(-1, k, *tensor.shape[1:])
-
-
-def merge_agents(parts: list[torch.nn.Module]) -> torch.nn.Module:
-    """The groups' batched agents (SAC or BCQ, in group order) as one batched agent of all K; a tensor
-    that does not grow with K is shared by all agents."""
-    full = batched_like(parts[0], sum(part.k for part in parts))
-    merged = {}
-    for name, target in full.state_dict().items():
-        tensors = [part.state_dict()[name].cpu() for part in parts]
-        merged[name] = (tensors[0] if target.shape == tensors[0].shape else
-                        torch.cat([per_agent(t, part.k) for t, part in zip(tensors, parts)], 1).view(target.shape))
-    full.load_state_dict(merged)
-    return full
-
-
-def select_agents(agent: torch.nn.Module, rows: list[int]) -> torch.nn.Module:
-    """Agents ``rows`` of a batched agent, in that order, as a batched agent of their own."""
-    chosen = batched_like(agent, len(rows))
-    wider = batched_like(agent, agent.k + 1).state_dict()  # the tensors that grow with K are per agent
-    state = {}
-    for name, tensor in agent.state_dict().items():
-        tensor = tensor.cpu()
-        state[name] = (tensor if wider[name].shape == tensor.shape else
-                       per_agent(tensor, agent.k)[:, rows].reshape(-1, *tensor.shape[1:]))
-    chosen.load_state_dict(state)
-    return chosen
 
 
 def in_groups(run: Run, progress: Progress, key: str, description: str, n: int, total: int, work,
@@ -245,7 +205,8 @@ def teachers_work(progress: Progress, description: str, teacher: dict, batches, 
 @phase("extract")
 def extract(run: Run, progress: Progress) -> None:
     """Phase 1: a teacher per MDP (BCQ; Batch SAC for the toy) and the Batch SAC baseline, on the
-    last ``recent_fraction`` of every batch (the teachers and both merged baselines alike)."""
+    last ``recent_fraction`` of every batch (the teachers and both merged baselines alike; the
+    merged baselines, as the distillation, without the validation MDPs)."""
     config = run.config
     settings = config["phases"]["extract"]
     batches = run.teacher_batches(progress)
@@ -262,7 +223,7 @@ def extract(run: Run, progress: Progress) -> None:
     # The baseline that shows MDP mis-identification: Batch SAC on all batches merged, no task
     # information. Every tenth of training, its value estimate at each train task's first state
     # is set against the discounted return it actually gets there.
-    merged = {key: np.concatenate([b[key] for b in batches]) for key in sac.BUFFER_KEYS}
+    merged = {key: np.concatenate([batches[k][key] for k in run.distilled_rows]) for key in sac.BUFFER_KEYS}
     env_kwargs = [{config["parameter"]: task} for task in config["train_tasks"]]
     rows: list[str] = []
 
@@ -294,11 +255,13 @@ def extract(run: Run, progress: Progress) -> None:
 @phase("distill", needs="extract")
 def distill(run: Run, progress: Progress) -> None:
     """Phase 2: tiMe distils the teachers into Q_S (G_S, xi_S) with the set encoder f and E, P, on all
-    but a held-out share of each MDP's batch. Each loss term's curve goes to curves/distill.csv, and
-    what the model kept of its teachers on the held-out share to model/fidelity.json."""
-    batches = run.teacher_batches(progress)
+    but a held-out share of each MDP's batch (of every MDP but the validation ones). Each loss
+    term's curve goes to curves/distill.csv, and what the model kept of its teachers on the held-out
+    share to model/fidelity.json."""
+    rows = run.distilled_rows  # not the validation MDPs
+    batches = [run.teacher_batches(progress)[k] for k in rows]
     _, _, max_action = run.spaces()
-    teachers = run.teachers()
+    teachers = run.teachers(rows)
     cfg = tiMe.TiMeConfig(**run.config["phases"]["distill"])
     seed = run.seed("distill")
     train, held_out = split_holdout(batches, cfg.holdout_fraction, seed)
@@ -318,7 +281,7 @@ def distill(run: Run, progress: Progress) -> None:
     run.folder("curves")
     run.write("curves/distill.csv", ",".join(columns) + "\n" + "".join(
         ",".join(f"{row[c]:.6g}" for c in columns) + "\n" for row in curve))
-    kept = fidelity(model, teachers, held_out, train, run.config["train_tasks"], seed)
+    kept = fidelity(model, teachers, held_out, train, [run.config["train_tasks"][k] for k in rows], seed)
     # which part of each batch it was distilled on: what diagnose must split the same way
     kept["recent_fraction"] = run.recent_fraction
     run.write("model/fidelity.json", kept)

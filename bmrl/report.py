@@ -199,8 +199,9 @@ def results_table(run: Path, config: dict) -> Table:
     rows = score_rows(run)
     references = {row["reference"] for row in rows if row["split"] != "sweep" and row["reference"]}
     tiMe_rows = [r for r in rows if r["method"] == "tiMe"]
+    splits = held_out_splits(rows)
     left_out = left_out_note({"test": split_score(tiMe_rows, "test", "reference", config["test_tasks"]),
-                              **{split: split_score(tiMe_rows, split) for split in ("train", "sweep")}})
+                              **{split: split_score(tiMe_rows, split) for split in splits}})
     table = Table(title=f"zero-shot returns: {run.name}", box=box.SIMPLE_HEAD,
                   caption=f"return (normalized); {NORMALIZED}; reference: "
                           f"{' or '.join(sorted(references)) or 'none yet'}"
@@ -211,7 +212,7 @@ def results_table(run: Path, config: dict) -> Table:
     table.add_column("method")
     for task in config["test_tasks"]:
         table.add_column(f"test {task:.4g}\n{spacings_from_train(task, config['train_tasks']):.2f} sp", justify="right")
-    for column in ("test vs reference", "train return", "sweep return", "train vs teachers", "sweep vs teachers"):
+    for column in ("test vs reference", "train return", "sweep return", *(f"{split} vs teachers" for split in splits)):
         table.add_column(column, justify="right")
     for method in dict.fromkeys(r["method"] for r in rows):  # score_rows gives the report's order
         mine = [r for r in rows if r["method"] == method]
@@ -228,8 +229,14 @@ def results_table(run: Path, config: dict) -> Table:
                  any(r["split"] == split for r in mine) else None for split in ("train", "sweep")]
         table.add_row(method, *cells, split_score(mine, "test", "reference", config["test_tasks"]).cell(),
                       *("" if m is None else f"{m:.1f}" for m in means),
-                      *(split_score(mine, split).cell() for split in ("train", "sweep")))
+                      *(split_score(mine, split).cell() for split in splits))
     return table
+
+
+def held_out_splits(rows: list[dict]) -> tuple[str, ...]:
+    """The splits scored against the teachers: train, validation where the run has validation MDPs,
+    and the sweep."""
+    return ("train", "validation", "sweep") if any(r["split"] == "validation" for r in rows) else ("train", "sweep")
 
 
 def spacings_from_train(task: float, train: list[float]) -> float:
@@ -258,20 +265,21 @@ def seed_table(runs: list[Path], config: dict) -> Table:
     table.add_column("method")
     for task in tasks:
         table.add_column(f"test {task:.4g}", justify="right")
-    for column in ("test vs reference", "train vs teachers", "sweep vs teachers"):
+    every = [score_rows(run) for run in runs]
+    splits = held_out_splits([r for rows in every for r in rows])
+    for column in ("test vs reference", *(f"{split} vs teachers" for split in splits)):
         table.add_column(column, justify="right")
     versus: dict[tuple[str, str], list[float]] = {}
-    for run in runs:
-        rows = score_rows(run)
+    for rows in every:
         for method in scores:
             mine = [r for r in rows if r["method"] == method]
-            for split, score in (("test", split_score(mine, "test", "reference", tasks)),
-                                 ("train", split_score(mine, "train")), ("sweep", split_score(mine, "sweep"))):
+            for split in ("test", *splits):
+                score = split_score(mine, "test", "reference", tasks) if split == "test" else split_score(mine, split)
                 if score.ratio is not None:
                     versus.setdefault((method, split), []).append(score.ratio)
     for method, per_task in scores.items():
         table.add_row(method, *(spread(per_task.get(t)) for t in tasks),
-                      *(spread(versus.get((method, split))) for split in ("test", "train", "sweep")))
+                      *(spread(versus.get((method, split))) for split in ("test", *splits)))
     return table
 
 

@@ -33,6 +33,7 @@ import sac
 import tiMe
 from bmrl import cluster
 from bmrl import machine as host
+from bmrl.batched import select_agents
 from bmrl.errors import BadInput, cannot_write, checked
 from bmrl.families import MAX_MDPS, env_family, family_of, file_name, parse_tasks, refuse_test_on_train
 from bmrl.presets import GROUP_SEED_STRIDE, PRESETS, SEED_OFFSETS, phase_settings
@@ -200,12 +201,14 @@ class Run:
     @classmethod
     def prepare(cls, family: str | envs.Family, mdps: int | None, preset: str, seed: int, device: str,
                 out: Path | None, precision: str = "auto", train_tasks: list[float] | None = None,
-                extra: dict | None = None, groups: int = 1) -> Run:
+                extra: dict | None = None, groups: int = 1, validation_mdps: int = 0) -> Run:
         """Validate the request and create (or reopen, for a resume) the run folder and its config.
         ``groups``: the per-MDP phases in that many groups of MDPs, each a model with a seed of its own.
         ``family`` is a built-in family's name or a family from any env (``env_family``), whose
         description the config keeps. ``train_tasks`` (default: the family's N evenly spaced) and
-        ``extra`` keys of the config are for data that comes from elsewhere (``data.py``)."""
+        ``extra`` keys of the config are for data that comes from elsewhere (``data.py``).
+        ``validation_mdps``: that many train MDPs, evenly spaced and never the ends, whose data and
+        teachers are made but which the distillation and the merged baselines never see."""
         if isinstance(family, envs.Family):
             fam = family
             extra = {**(extra or {}), "family_spec": {**asdict(fam), "test_tasks": list(fam.test_tasks)}}
@@ -242,6 +245,8 @@ class Run:
             **(extra or {}),
         }
         refuse_test_on_train(fam, config["train_tasks"], config["test_tasks"])
+        config["validation_mdps"] = validation_mdps
+        config["validation_tasks"] = validation_tasks(config["train_tasks"], validation_mdps)
         if "imported" in config:  # the order of someone else's data says nothing of when it was gathered
             config["phases"]["extract"]["recent_fraction"] = 1.0
         if out.exists() and not out.is_dir():
@@ -250,7 +255,8 @@ class Run:
             existing = read_config(out)
             if requested == "auto":  # resuming with the default keeps the run's own precision
                 config["precision"] = existing["precision"]
-            keys = ("family", "mdps", "preset", "seed", "precision", "family_spec", "groups")
+            keys = ("family", "mdps", "preset", "seed", "precision", "family_spec", "groups", "validation_tasks")
+            existing.setdefault("validation_tasks", [])  # a run made before validation MDPs existed
             if any(existing.get(key) != config.get(key) for key in keys):
                 held = ", ".join(f"{key}={existing.get(key)}" for key in keys if key in existing)
                 raise BadInput(f"--out {out} holds another run ({held}); choose another folder")
@@ -335,6 +341,13 @@ class Run:
     def offline(self) -> bool:
         """The run's data came with no env to roll out in (``bmrl import --no-env``)."""
         return self.config["env_id"] is None
+
+    @property
+    def distilled_rows(self) -> list[int]:
+        """The train MDPs (their indices) that the distillation and the merged baselines learn from:
+        all but the validation MDPs."""
+        held = self.config.get("validation_tasks", [])
+        return [k for k, t in enumerate(self.config["train_tasks"]) if not np.isclose(t, held).any()]
 
     def seed(self, name: str) -> int:
         """The seed of one part of the run: the run's seed plus that part's offset."""
@@ -428,13 +441,14 @@ class Run:
         return self.config["phases"]["extract"]["recent_fraction"]
 
     def distilled_batches(self, progress: Progress | None = None) -> list[dict[str, np.ndarray]]:
-        """The batches the run's model was distilled on, its held-out share among them, as
-        model/fidelity.json records (config.json's share may have been edited since)."""
+        """The batches the run's model was distilled on (``distilled_rows``), its held-out share
+        among them, as model/fidelity.json records (config.json's share may have been edited since)."""
         kept = read_json(self.path / "model" / "fidelity.json", "the distill phase's record",
                          "re-run `bmrl distill`")
         if kept is None or "recent_fraction" not in kept:
             raise BadInput(f"{self.path}/model/fidelity.json is missing or damaged: re-run `bmrl distill`")
-        return self.teacher_batches(progress, kept["recent_fraction"])
+        batches = self.teacher_batches(progress, kept["recent_fraction"])
+        return [batches[k] for k in self.distilled_rows]
 
     def weights(self, name: str, file: str, load, k: int | None = None):
         """A weights file of the run, checked against the run's env and (given ``k``) its number of agents."""
@@ -447,9 +461,12 @@ class Run:
                            f"{self.config['env_id']}; re-run the phase that wrote {file}")
         return agent
 
-    def teachers(self) -> tiMe.Teachers:
-        """Phase 1's K teachers, one per train MDP."""
-        return self.weights("teachers", "teachers/teachers.safetensors", tiMe.load_teachers, self.config["mdps"])
+    def teachers(self, rows: list[int] | None = None) -> tiMe.Teachers:
+        """Phase 1's K teachers, one per train MDP (or those of ``rows``, in that order)."""
+        teachers = self.weights("teachers", "teachers/teachers.safetensors", tiMe.load_teachers, self.config["mdps"])
+        if rows is None or rows == list(range(teachers.k)):
+            return teachers
+        return tiMe.Teachers(select_agents(teachers.agent, rows).to(self.config["device"]).requires_grad_(False))
 
     def model(self) -> tiMe.TiMe:
         """tiMe's weights, acting as config.json's distill settings say now: how many proposals it
@@ -569,12 +586,25 @@ def how_to_run(checkpoint_every: float = CHECKPOINT_EVERY_S, engine: str = "seri
 
 
 START_OPTIONS = ("family", "env_id", "task_kwarg", "tasks", "test_tasks", "mdps", "preset", "seed", "device", "out",
-                 "precision", "groups")
+                 "precision", "groups", "validation_mdps")
+
+
+def validation_tasks(train: list[float], k: int) -> list[float]:
+    """``k`` of the train tasks, evenly spaced and never the ends (so each lies between train MDPs
+    the distillation sees)."""
+    if k == 0:
+        return []
+    if not 0 < k <= len(train) - 2:
+        raise BadInput(f"--validation-mdps must be in [0, {max(len(train) - 2, 0)}] (the train MDPs but the two "
+                       f"ends), got {k}")
+    order = np.argsort(train)
+    picks = np.round(np.linspace(0, len(train) - 1, k + 2)[1:-1]).astype(int)
+    return sorted(float(train[order[i]]) for i in picks)
 
 
 def start(family: str | None, env_id: str | None, task_kwarg: str | None, tasks: str | None, test_tasks: str | None,
           mdps: int | None, preset: str, seed: int, device: str, out: Path | None, precision: str, groups: int,
-          asked: dict | None = None) -> Run:
+          validation_mdps: int = 0, asked: dict | None = None) -> Run:
     """A run of a built-in family, or of the family from ``env_id``; with neither, the run that
     ``out`` holds, on its own settings, or else a new run of ``point``. ``asked``: the settings the
     command line gave, which a resumed run must hold too."""
@@ -582,7 +612,8 @@ def start(family: str | None, env_id: str | None, task_kwarg: str | None, tasks:
         if task_kwarg is not None or tasks is not None or test_tasks is not None:
             raise BadInput("--task-kwarg, --tasks and --test-tasks go with --env-id")
         if family is not None or out is None or not (out / "config.json").is_file():
-            return Run.prepare(family or "point", mdps, preset, seed, device, out, precision, groups=groups)
+            return Run.prepare(family or "point", mdps, preset, seed, device, out, precision, groups=groups,
+                               validation_mdps=validation_mdps)
         run = Run.open(out, device)
         # a resume goes on with the run's own settings: one asked for on top would be ignored
         differ = {key: value for key, value in (asked or {}).items() if run.config.get(key) != value}
@@ -596,4 +627,4 @@ def start(family: str | None, env_id: str | None, task_kwarg: str | None, tasks:
     train = None if tasks is None else parse_tasks(tasks, "--tasks")
     test = None if test_tasks is None else parse_tasks(test_tasks, "--test-tasks")
     return Run.prepare(env_family(env_id, task_kwarg, train, test), mdps, preset, seed, device, out, precision,
-                       train_tasks=train, groups=groups)
+                       train_tasks=train, groups=groups, validation_mdps=validation_mdps)

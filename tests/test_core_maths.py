@@ -11,7 +11,7 @@ from helpers import random_batches
 import bcq
 import sac
 import tiMe
-from bmrl.phases import select_agents
+from bmrl.batched import select_agents
 
 K, OBS, ACT = 3, 3, 2
 SMALL_BCQ = replace(bcq.BCQConfig(), hidden1=32, hidden2=32, vae_hidden=32, target_candidates=4, phi=0.5)

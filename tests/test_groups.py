@@ -16,8 +16,9 @@ from helpers import ROOT, assert_bad_input, invoke, one_thread
 import bcq
 import sac
 from bmrl import cluster
+from bmrl.batched import merge_agents, select_agents
 from bmrl.errors import BadInput
-from bmrl.phases import group_indices, merge_agents, select_agents
+from bmrl.phases import group_indices
 from bmrl.presets import GROUP_SEED_STRIDE
 from bmrl.progress import PrintProgress
 
