@@ -179,11 +179,13 @@ class TiMe(nn.Module):
             self.super_generator = mlp(obs_dim + latent_dim + m, c.generator_width, c.generator_layers, act_dim)
             self.super_perturbation = mlp(obs_dim + act_dim + m, c.perturbation_width, c.perturbation_layers, act_dim)
 
-    def fit_normalization(self, transitions: torch.Tensor, teacher_q: torch.Tensor) -> None:
+    def fit_normalization(self, transitions: torch.Tensor, teacher_q: torch.Tensor | None = None) -> None:
+        """The train data's statistics; Q_S's too given the teachers' values (else it predicts raw values)."""
         self.transition_mean.copy_(transitions.mean(0))
         self.transition_std.copy_(transitions.std(0).clamp(min=1e-3))
-        self.q_mean.copy_(teacher_q.mean())
-        self.q_std.copy_(teacher_q.std().clamp(min=1e-3))
+        if teacher_q is not None:
+            self.q_mean.copy_(teacher_q.mean())
+            self.q_std.copy_(teacher_q.std().clamp(min=1e-3))
 
     def standardize(self, x: torch.Tensor, part: str) -> torch.Tensor:
         """One part of the (s, a, r, s') layout in the train data's standard units."""
@@ -280,6 +282,7 @@ class ContextSampler:
         self.obs_dim, self.act_dim = data["obs"].shape[-1], data["actions"].shape[-1]
         self.layout = transition_layout(self.obs_dim, self.act_dim)
         self.transitions = torch.cat([data["obs"], data["actions"], data["rewards"], data["next_obs"]], -1)
+        self.terminations = data["terminations"]
         self.teacher_q = None if teachers is None else self.teacher_values(teachers)
 
     @torch.no_grad()
@@ -289,13 +292,14 @@ class ContextSampler:
                           for i in range(0, obs.shape[1], chunk)], 1)
 
     def sample(self, batch_per_task: int, context_size: int) -> dict[str, torch.Tensor]:
-        """``batch_per_task`` transitions of every MDP, each with a context of ``context_size`` others
-        drawn anywhere in the same batch."""
+        """``batch_per_task`` transitions of every MDP (and whether each ended its episode), each with a
+        context of ``context_size`` others drawn anywhere in the same batch."""
         k, b, c = self.k, batch_per_task, context_size
         rows = torch.arange(k, device=self.device)
         idx = (torch.rand(k, b, device=self.device) * self.sizes[:, None]).long()
         picked = self.transitions[rows[:, None], idx]
         batch = {part: picked[..., where] for part, where in self.layout.items()}
+        batch["terminations"] = self.terminations[rows[:, None], idx]
         # The context excludes the transition itself: draw among the other size-1 and skip it.
         ctx = (torch.rand(k, b, c, device=self.device) * (self.sizes[:, None, None] - 1)).long()
         ctx = ctx + (ctx >= idx[..., None]).long()

@@ -26,7 +26,7 @@ from bmrl import report  # noqa: E402
 from bmrl.errors import BadInput  # noqa: E402
 from bmrl.run import Run  # noqa: E402
 
-METHODS = ("tiMe", "teacher", "batch_sac", "bcq_merged")
+METHODS = ("tiMe", "context_bcq", "teacher", "batch_sac", "bcq_merged")
 SPLITS = ("train", "validation", "sweep")
 
 

@@ -12,7 +12,7 @@ import torch
 import bcq
 import sac
 import tiMe
-from bmrl import report
+from bmrl import context_bcq, report
 from bmrl.errors import BadInput, checked
 from bmrl.families import MAX_TASKS, family_of
 from bmrl.progress import Progress
@@ -181,6 +181,9 @@ def evaluation_methods(run: Run, tasks: list[float], seed: int) -> tuple[dict, s
     if config["phases"]["extract"]["teacher"]["kind"] == "bcq":
         bcq_merged = run.weights("merged BCQ baseline", "baselines/bcq_merged.safetensors", bcq.load_agent, 1)
         methods["bcq_merged"] = (MemorylessPolicy(bcq_merged.act), tasks)
+        if (run.path / "baselines" / "context_bcq.safetensors").exists():  # a run from before it has none
+            alternative = run.model("context_bcq baseline", "baselines/context_bcq.safetensors", context_bcq.load_model)
+            methods["context_bcq"] = (tiMe.ZeroShotAgent(alternative, len(tasks), seed), tasks)
     if "oracle" in run.done():
         oracle = run.weights("oracle", "oracle/oracle.safetensors", tiMe.load_teachers, len(config["test_tasks"]))
         tested = [t for t in tasks if any(np.isclose(t, config["test_tasks"]))]

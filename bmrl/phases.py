@@ -14,7 +14,7 @@ import numpy as np
 import bcq
 import sac
 import tiMe
-from bmrl import cluster
+from bmrl import cluster, context_bcq
 from bmrl.batched import merge_agents, select_agents
 from bmrl.diagnostics import diagnose, fidelity, split_holdout
 from bmrl.errors import BadInput, checked
@@ -250,6 +250,19 @@ def extract(run: Run, progress: Progress) -> None:
         merged_bcq = train_bcq(progress, "extract: BCQ (merged)", [merged], teacher["bcq"], max_action,
                                run.seed("bcq_merged"), config["device"], checkpoints, checkpoints.resume())
         save("merged BCQ baseline", merged_bcq, bcq.save_agent, run.folder("baselines") / "bcq_merged.safetensors")
+        # The direct alternative to the distillation: tiMe's network trained by BCQ's losses end to end.
+        cfg = tiMe.TiMeConfig(**config["phases"]["distill"])
+        checkpoints = Checkpoints(run, progress, "extract-context_bcq", cfg.updates)
+        bar = progress.bar("extract: context_bcq", cfg.updates)
+
+        def on_progress(update: int, info: dict) -> None:
+            refuse_diverged_losses("context_bcq", update, info)
+            progress.update(bar, update, f"critic loss {info['critic']:.3g}")
+
+        model = context_bcq.train([batches[k] for k in run.distilled_rows], max_action, cfg,
+                                  bcq.BCQConfig(**teacher["bcq"]), run.seed("context_bcq"), config["device"],
+                                  on_progress, report_every(cfg.updates), checkpoints, checkpoints.resume())
+        save("context_bcq baseline", model, context_bcq.save_model, run.folder("baselines") / "context_bcq.safetensors")
 
 
 @phase("distill", needs="extract")

@@ -163,5 +163,5 @@ def phase_settings(preset: str, family: str, precision: str = "fp32") -> dict:
 # tiMe.py's command line 20_000 for its test: those stay each file's own business.) Group g of a
 # per-MDP phase adds g times GROUP_SEED_STRIDE, which is above every offset (``group_seed``).
 GROUP_SEED_STRIDE = 100_000
-SEED_OFFSETS = {"collect": 0, "teachers": 1, "batch_sac": 2, "distill": 3, "bcq_merged": 4,
+SEED_OFFSETS = {"collect": 0, "teachers": 1, "batch_sac": 2, "distill": 3, "bcq_merged": 4, "context_bcq": 5,
                 "value_check": 30_000, "evaluate": 40_000, "oracle": 50_000, "diagnose": 60_000}

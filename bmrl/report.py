@@ -16,7 +16,7 @@ import numpy as np
 from rich import box
 from rich.table import Table
 
-METHOD_ORDER = ["tiMe", "teacher", "oracle", "batch_sac", "bcq_merged", "random"]
+METHOD_ORDER = ["tiMe", "teacher", "oracle", "batch_sac", "bcq_merged", "context_bcq", "random"]
 
 
 def families_table(families) -> Table:

@@ -351,7 +351,8 @@ class Run:
 
     def seed(self, name: str) -> int:
         """The seed of one part of the run: the run's seed plus that part's offset."""
-        return self.config["seed"] + self.config["seed_offsets"][name]
+        # a run made before a part existed takes that part's offset from today's table
+        return self.config["seed"] + self.config["seed_offsets"].get(name, SEED_OFFSETS[name])
 
     def folder(self, name: str) -> Path:
         (self.path / name).mkdir(exist_ok=True)
@@ -468,11 +469,12 @@ class Run:
             return teachers
         return tiMe.Teachers(select_agents(teachers.agent, rows).to(self.config["device"]).requires_grad_(False))
 
-    def model(self) -> tiMe.TiMe:
-        """tiMe's weights, acting as config.json's distill settings say now: how many proposals it
-        ranks and which context it acts on are read at every evaluation, not frozen at distillation,
-        so a run re-evaluated after editing them acts on the new ones."""
-        model = self.weights("model", "model/time.safetensors", tiMe.load_model)
+    def model(self, name: str = "model", file: str = "model/time.safetensors", load=tiMe.load_model) -> tiMe.TiMe:
+        """tiMe's weights (or context_bcq's, which acts as tiMe does), acting as config.json's distill
+        settings say now: how many proposals it ranks and which context it acts on are read at every
+        evaluation, not frozen at distillation, so a run re-evaluated after editing them acts on the
+        new ones."""
+        model = self.weights(name, file, load)
         settings = self.config["phases"]["distill"]  # checked when config.json was read
         model.config = replace(model.config, **{key: settings[key] for key in ACTING if key in settings})
         return model

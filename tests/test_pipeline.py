@@ -138,7 +138,8 @@ def test_run_halfcheetah_smoke_with_bcq_teachers(halfcheetah_smoke):
     test_tasks = {r["task"] for r in records if r["split"] == "test"}
     assert sorted(test_tasks) == pytest.approx([0.475, 1.075, 1.475])
     assert all("mean_velocity" in r for r in records)
-    assert {r["method"] for r in records} == {"tiMe", "teacher", "oracle", "batch_sac", "bcq_merged", "random"}
+    assert {r["method"] for r in records} == {"tiMe", "teacher", "oracle", "batch_sac", "bcq_merged", "context_bcq",
+                                              "random"}
     assert {r["split"] for r in records if r["method"] == "bcq_merged"} == {"train", "test", "sweep"}
     assert bcq.load_agent(out / "teachers" / "teachers.safetensors").k == 4
     assert (out / "plots" / "velocity_sweep.png").read_bytes()[:4] == b"\x89PNG"
@@ -324,7 +325,8 @@ def test_dynamics_families_run_end_to_end_on_the_smoke_preset(tmp_path, family, 
     assert config["parameter"] == fam.parameter and config["mdps"] == (mdps or fam.default_mdps)
     assert config["phases"]["extract"]["teacher"]["kind"] == "bcq"
     records = json.loads((out / "eval" / "results.json").read_text())
-    assert {r["method"] for r in records} == {"tiMe", "teacher", "oracle", "batch_sac", "bcq_merged", "random"}
+    assert {r["method"] for r in records} == {"tiMe", "teacher", "oracle", "batch_sac", "bcq_merged", "context_bcq",
+                                              "random"}
     assert sorted(r["task"] for r in records if r["method"] == "oracle") == pytest.approx(fam.test_tasks)
     # train, test and the midpoints between train tasks
     tiMe_tasks = sorted(r["task"] for r in records if r["method"] == "tiMe")
