@@ -208,12 +208,15 @@ def results_table(run: Path, config: dict) -> Table:
                           + ("; teacher on a test task: interpolated, what a distillation that kept everything "
                              "would earn" if any(r.get("interpolated") for r in rows) else "")
                           + (f"; tiMe's {left_out}" if left_out else "; no task left out of a mean")
-                          + "; sp: a test task's distance to the nearest train task, in train-task spacings")
+                          + "; sp: a test task's distance to the nearest train task, in train-task spacings; "
+                          "updates and samples: each trained method's gradient updates and the transitions they saw")
     table.add_column("method")
     for task in config["test_tasks"]:
         table.add_column(f"test {task:.4g}\n{spacings_from_train(task, config['train_tasks']):.2f} sp", justify="right")
-    for column in ("test vs reference", "train return", "sweep return", *(f"{split} vs teachers" for split in splits)):
+    for column in ("test vs reference", "train return", "sweep return", *(f"{split} vs teachers" for split in splits),
+                   "updates", "samples"):
         table.add_column(column, justify="right")
+    budget = budgets(config)
     for method in dict.fromkeys(r["method"] for r in rows):  # score_rows gives the report's order
         mine = [r for r in rows if r["method"] == method]
         cells = []
@@ -229,8 +232,31 @@ def results_table(run: Path, config: dict) -> Table:
                  any(r["split"] == split for r in mine) else None for split in ("train", "sweep")]
         table.add_row(method, *cells, split_score(mine, "test", "reference", config["test_tasks"]).cell(),
                       *("" if m is None else f"{m:.1f}" for m in means),
-                      *(split_score(mine, split).cell() for split in splits))
+                      *(split_score(mine, split).cell() for split in splits),
+                      *((count(budget[method][0]), count(budget[method][1]) + budget[method][2]) if method in budget
+                        else ("", "")))
     return table
+
+
+def budgets(config: dict) -> dict[str, tuple[int, int, str]]:
+    """Each trained method's gradient updates and the transitions it saw (updates x minibatch), from
+    the run's settings: (updates, samples, what the samples are of)."""
+    extract, distill = config["phases"]["extract"], config["phases"]["distill"]
+    teacher = extract["teacher"]["bcq"] if extract["teacher"]["kind"] == "bcq" else {
+        "updates": extract["teacher"]["updates"], "batch_size": extract["teacher"]["sac"]["batch_size"]}
+    distilled = config["mdps"] - len(config.get("validation_tasks", []))
+    tiMe = (distill["updates"], distill["updates"] * distill["batch_per_task"] * distilled, "")
+    out = {"tiMe": tiMe, "teacher": (teacher["updates"], teacher["updates"] * teacher["batch_size"], " per MDP"),
+           "batch_sac": (extract["batch_sac"]["updates"],
+                         extract["batch_sac"]["updates"] * extract["batch_sac"]["sac"]["batch_size"], "")}
+    if extract["teacher"]["kind"] == "bcq":
+        out["bcq_merged"] = (teacher["updates"], teacher["updates"] * teacher["batch_size"], "")
+        out["context_bcq"] = tiMe
+    return out
+
+
+def count(n: float) -> str:
+    return f"{n / 1e6:.3g}M" if n >= 1e6 else f"{n / 1e3:.3g}k" if n >= 1e3 else f"{n:g}"
 
 
 def held_out_splits(rows: list[dict]) -> tuple[str, ...]:

@@ -216,3 +216,12 @@ def test_the_probe_r2_of_the_report_is_the_fidelity_file_s():
     targets = np.array([0.0, 1.0, 2.0, 3.0])
     assert report.r_squared(targets, targets) == 1.0
     assert report.r_squared(np.full(4, targets.mean()), targets) == 0.0
+
+
+def test_the_budgets_side_by_side_are_the_presets_updates_times_minibatches():
+    config = {"mdps": 16, "phases": phase_settings("default", "hopper"), "validation_tasks": [0.627, 1.253, 1.723]}
+    budget = report.budgets(config)
+    assert budget["tiMe"][:2] == budget["context_bcq"][:2] == (20_000, 20_000 * 16 * 13)  # 13 MDPs distilled
+    assert budget["bcq_merged"][:2] == (20_000, 20_000 * 100) and budget["teacher"][2] == " per MDP"
+    assert budget["batch_sac"][:2] == (10_000, 10_000 * 256)
+    assert "context_bcq" not in report.budgets({"mdps": 3, "phases": phase_settings("default", "point")})
