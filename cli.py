@@ -250,7 +250,7 @@ def play(run: Path = typer.Argument(..., help="a run folder with a distilled mod
          seed: int = typer.Option(None, help="seed of the env and of tiMe's candidates (default: evaluate's)"),
          video: Path = typer.Option(None, "--video", help="write the rollout to this .gif or .mp4"),
          compare: str = typer.Option(None, "--compare", help="beside tiMe: teacher (the nearest train task's), "
-                                     "bcq_merged, batch_sac, oracle or random"),
+                                     "context_bcq, bcq_merged, batch_sac, oracle or random"),
          every: int = typer.Option(1, "--every", help="with --video, a frame at every N-th step"),
          device: str = DEVICE) -> None:
     """Roll tiMe out zero-shot at any task value: a line per episode, and the rollout as a video."""

@@ -51,10 +51,8 @@ class Agent:
 
     def task_estimate(self) -> float | None:
         """The task value that the embedding of the context names (the run's linear probe, fitted on
-        train MDPs' buffer contexts); None before the episode's first transition."""
-        if self.probe is None:
-            raise BadInput("this run has no embedding probe (model/fidelity.json): re-run bmrl distill")
-        if not bool(self.zero_shot.informed()[0]):
+        train MDPs' buffer contexts); None before the episode's first transition, or with no probe."""
+        if self.probe is None or not bool(self.zero_shot.informed()[0]):
             return None
         embedding = self.zero_shot.embedding()[0].cpu().double().numpy()
         return float(embedding @ np.asarray(self.probe["weights"]) + self.probe["bias"])

@@ -23,14 +23,14 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from PIL import Image, ImageDraw, ImageFont  # noqa: E402
 
-from bmrl import evaluation  # noqa: E402
+from bmrl import context_bcq, evaluation  # noqa: E402
 from bmrl.agent import Agent, env_of, load_agent  # noqa: E402
 from bmrl.errors import BadInput  # noqa: E402
 from bmrl.run import MAX_EPISODES, Run  # noqa: E402
 
 WIDTH, HEIGHT, CAPTION = 320, 240, 32  # pixels: frame and caption band, multiples of 16 for MP4
 MAX_FPS = 50  # GIF frames last at least 20 ms in most viewers
-COMPARABLE = ("teacher", "bcq_merged", "batch_sac", "oracle", "random")
+COMPARABLE = ("teacher", "context_bcq", "bcq_merged", "batch_sac", "oracle", "random")
 NO_GL = ("cannot render {env_id} here ({why}); on a machine without a display install Mesa's EGL "
          "(apt install libegl1 libgl1-mesa-dri) and set MUJOCO_GL=egl")
 NO_FFMPEG = "writing MP4 needs imageio with its ffmpeg: pip install 'bmrl[video]' (a .gif needs nothing more)"
@@ -55,11 +55,16 @@ class Memoryless:
         return None
 
 
-def compared_policy(run: Run, method: str, task: float, seed: int) -> tuple[Memoryless, str]:
+def compared_policy(run: Run, method: str, task: float, seed: int) -> tuple[Agent | Memoryless, str]:
     """``method``'s policy as ``bmrl evaluate`` builds it, and its name in the caption: the teacher
-    of the nearest train task, the oracle only on a test task."""
+    of the nearest train task, the oracle only on a test task; context_bcq acts as tiMe does."""
     if method not in COMPARABLE:
         raise BadInput(f"--compare: choose one of {', '.join(COMPARABLE)}, got {method!r}")
+    if method == "context_bcq":
+        if not (run.path / "baselines" / "context_bcq.safetensors").exists():
+            raise BadInput("--compare context_bcq: this run has none (its teachers are not BCQ, or it predates it)")
+        model = run.model("context_bcq baseline", "baselines/context_bcq.safetensors", context_bcq.load_model)
+        return Agent(model, seed, run.config["parameter"], None), method
     train = np.asarray(run.config["train_tasks"])
     at = float(train[np.abs(train - task).argmin()]) if method == "teacher" else task
     if method == "oracle" and not any(np.isclose(task, run.config["test_tasks"])):
@@ -261,8 +266,12 @@ def write_video(video: Path, frames: list[np.ndarray], fps: float) -> None:
     """The frames as a GIF (Pillow) or an MP4 (imageio's ffmpeg), written whole or not at all."""
     part = video.with_name(f".{video.stem}.part{video.suffix}")
     if video.suffix.lower() == ".gif":
-        images = [Image.fromarray(f) for f in frames]
-        images[0].save(part, format="GIF", save_all=True, append_images=images[1:], loop=0,
+        # one 64-colour palette from a strip of frames, undithered: a rollout's colours change little,
+        # and a palette per frame makes the file several times larger (docs/using.md)
+        strip = np.concatenate(frames[:: max(1, len(frames) // 8)], 0)
+        palette = Image.fromarray(strip).quantize(colors=64)
+        images = [Image.fromarray(f).quantize(palette=palette, dither=Image.Dither.NONE) for f in frames]
+        images[0].save(part, format="GIF", save_all=True, append_images=images[1:], loop=0, optimize=True,
                        duration=max(20, round(1000 / fps)))
     else:
         import imageio.v2 as imageio

@@ -94,6 +94,12 @@ def test_play_writes_a_frame_per_step_of_hopper(hopper_run, tmp_path):
     assert not list(tmp_path.glob(".*part*"))
 
 
+def test_play_puts_context_bcq_beside_tiMe_acting_from_its_own_context(hopper_run):
+    result = invoke("play", hopper_run, "--task", "0.8", "--compare", "context_bcq")
+    assert result.exit_code == 0, result.output
+    assert re.search(r"context_bcq episode 0: return -?[\d.]+ over \d+ steps, mean velocity", result.output)
+
+
 def test_play_draws_the_toy_beside_a_teacher_as_mp4(point_without_oracle, tmp_path):
     video = tmp_path / "toy.mp4"
     result = invoke("play", point_without_oracle[0], "--task", "1.2", "--compare", "teacher", "--video", video)
@@ -108,6 +114,7 @@ def test_play_refuses_bad_input_in_one_line(hopper_run, tmp_path, monkeypatch):
     assert_bad_input(invoke("play", tmp_path / "nothing", "--task", "1.0"), "is not a folder")
     assert_bad_input(invoke("play", hopper_run, "--task", "1.0", "--video", tmp_path / "x.avi"), ".gif or .mp4")
     assert_bad_input(invoke("play", hopper_run, "--task", "1.0", "--compare", "oracle"), "test tasks only")
+    assert_bad_input(invoke("play", hopper_run, "--task", "1.0", "--compare", "sac"), "choose one of teacher")
     monkeypatch.setenv("MUJOCO_GL", "glfw")  # no display here: glfw cannot make a context
     monkeypatch.delenv("DISPLAY", raising=False)
     assert_bad_input(invoke("play", hopper_run, "--task", "1.0", "--video", tmp_path / "x.gif"), "install Mesa's EGL")
