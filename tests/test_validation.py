@@ -9,7 +9,7 @@ from helpers import assert_bad_input, invoke
 
 import sac
 import tiMe
-from bmrl import phases
+from bmrl import phases, report
 from bmrl.errors import BadInput
 from bmrl.run import recent as run_recent
 from bmrl.run import validation_tasks
@@ -57,7 +57,8 @@ def test_validation_mdps_are_held_out_of_training_and_scored_against_their_teach
     records = json.loads((out / "eval" / "results.json").read_text())
     at = {r["method"]: r for r in records if np.isclose(r["task"], 0.25)}
     assert at["tiMe"]["split"] == at["teacher"]["split"] == "validation"
-    assert "validation vs" in result.output
+    columns = [column.header for column in report.results_table(out, config).columns]
+    assert "validation vs teachers" in columns and "train vs teachers" in columns
     # the run goes on with its own validation MDPs, and refuses others
     assert_bad_input(invoke("run", "--validation-mdps", "2", "--out", out), "validation_mdps=1")
     assert_bad_input(invoke("run", "thermostat", "--mdps", "5", "--validation-mdps", "4", "--out", tmp_path / "x"),
