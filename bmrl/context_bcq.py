@@ -49,8 +49,10 @@ class ContextBCQ(tiMe.TiMe):
         return mean, log_std.clamp(-4, 15)
 
     def proposals(self, obs, embedding, target: ContextBCQ | None = None) -> torch.Tensor:
-        """BCQ's perturbed proposals at ``obs`` (the target network's perturbation given ``target``)."""
-        actions = self.generate(obs, bcq.sample_latent((*obs.shape[:-1], self.latent_dim), obs.device), embedding)
+        """BCQ's perturbed proposals at ``obs`` (the target network's perturbation given ``target``);
+        the generator's part carries no gradient."""
+        with torch.no_grad():
+            actions = self.generate(obs, bcq.sample_latent((*obs.shape[:-1], self.latent_dim), obs.device), embedding)
         perturbing = self if target is None else target
         return (actions + perturbing.perturbation(obs, actions, embedding)).clamp(-self.max_action, self.max_action)
 
@@ -78,16 +80,13 @@ def losses(model: ContextBCQ, target: ContextBCQ, batch: dict[str, torch.Tensor]
         soft_clipped = cfg.lmbda * torch.minimum(q1, q2) + (1 - cfg.lmbda) * torch.maximum(q1, q2)
         value = soft_clipped.view(k * b, n).max(1, keepdim=True).values
         target_q = rewards + cfg.gamma * (1 - terminations) * value
-    with torch.no_grad():
-        proposed = model.generate(obs, bcq.sample_latent((k * b, model.latent_dim), obs.device), fixed)
-    perturbed = (proposed + model.perturbation(obs, proposed, fixed)).clamp(-model.max_action, model.max_action)
     return {
         "critic": (model.q(obs, actions, embedding) - target_q).pow(2).mean()
         + (model.q2(obs, actions, embedding) - target_q).pow(2).mean(),
         "next_obs": (next_hat - model.standardize(next_obs, "next_obs")).pow(2).sum(-1).mean(),
         "reward": (reward_hat - model.standardize(rewards, "rewards")).pow(2).mean(),
         "vae": (recon - actions).pow(2).mean() + cfg.kl_weight * kl.mean(),
-        "actor": -model.q(obs, perturbed, fixed).mean(),
+        "actor": -model.q(obs, model.proposals(obs, fixed), fixed).mean(),
     }
 
 

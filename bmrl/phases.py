@@ -272,7 +272,8 @@ def distill(run: Run, progress: Progress) -> None:
     term's curve goes to curves/distill.csv, and what the model kept of its teachers on the held-out
     share to model/fidelity.json."""
     rows = run.distilled_rows  # not the validation MDPs
-    batches = [run.teacher_batches(progress)[k] for k in rows]
+    every = run.teacher_batches(progress)
+    batches = [every[k] for k in rows]
     _, _, max_action = run.spaces()
     teachers = run.teachers(rows)
     cfg = tiMe.TiMeConfig(**run.config["phases"]["distill"])
