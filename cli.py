@@ -112,7 +112,9 @@ VALIDATION = typer.Option(0, "--validation-mdps", help="K train MDPs (evenly spa
                           "distillation and the baselines; their teachers score tiMe there")
 ENGINE = typer.Option("serial", "--engine", help="serial or ray (BMRL_RAY_CPUS, _GPUS, _RETRIES: what a task reserves)")
 RAY_ADDRESS = typer.Option(None, "--ray-address", help="a Ray cluster (default: RAY_ADDRESS, else a local Ray)")
-EPISODES = typer.Option(None, help="episodes per task (default: the preset's)")
+EPISODES = typer.Option(None, help="episodes per task, every method's (default: the preset's)")
+BASELINES = typer.Option("all", "--baselines", help="beside tiMe: all, none, or some of batch_sac,bcq_merged,"
+                         "context_bcq")
 
 
 def given(ctx: typer.Context, *names: str) -> dict:
@@ -149,8 +151,8 @@ def collect_command(ctx: typer.Context, family: str = typer.Argument(None, help=
                     preset: str = PRESET, seed: int = SEED, device: str = DEVICE, precision: str = PRECISION,
                     out: Path = OUT, checkpoint_every: float = CHECKPOINT_EVERY, env_id: str = ENV_ID,
                     task_kwarg: str = TASK_KWARG, tasks: str = TASKS, test_tasks: str = TEST_TASKS,
-                    groups: int = GROUPS, validation_mdps: int = VALIDATION, engine: str = ENGINE,
-                    ray_address: str = RAY_ADDRESS) -> None:
+                    groups: int = GROUPS, validation_mdps: int = VALIDATION, baselines: str = BASELINES,
+                    engine: str = ENGINE, ray_address: str = RAY_ADDRESS) -> None:
     """Phase 0: train SAC online on each train MDP and keep its replay buffer as the data."""
     with one_line_errors():
         if family is None and env_id is None:
@@ -230,12 +232,14 @@ def run(
     checkpoint_every: float = CHECKPOINT_EVERY,
     with_oracle: bool = typer.Option(True, "--oracle/--no-oracle", help="train the oracle that normalizes scores"),
     env_id: str = ENV_ID, task_kwarg: str = TASK_KWARG, tasks: str = TASKS, test_tasks: str = TEST_TASKS,
-    groups: int = GROUPS, validation_mdps: int = VALIDATION, engine: str = ENGINE, ray_address: str = RAY_ADDRESS,
+    groups: int = GROUPS, validation_mdps: int = VALIDATION, baselines: str = BASELINES, engine: str = ENGINE,
+    ray_address: str = RAY_ADDRESS,
 ) -> None:
     """The whole pipeline: collect, extract, distill, oracle, evaluate, diagnose, report."""
     with one_line_errors():
         folder = pipeline(ctx, [phase for phase in PHASES if with_oracle or phase is not oracle],
-                          given(ctx, "mdps", "preset", "seed", "precision", "groups", "validation_mdps"))
+                          given(ctx, "mdps", "preset", "seed", "precision", "groups", "validation_mdps",
+                                "baselines"))
         paths = checked(plots.make_plots, folder.path)
         print_tables(folder)
     console.print("wall time: " + ", ".join(f"{p} {v['wall_s']:.0f} s" for p, v in folder.done().items()))

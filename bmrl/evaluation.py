@@ -16,7 +16,7 @@ from bmrl import context_bcq, report
 from bmrl.errors import BadInput, checked
 from bmrl.families import MAX_TASKS, family_of
 from bmrl.progress import Progress
-from bmrl.run import MAX_EPISODES, Run, acting, phase
+from bmrl.run import MAX_EPISODES, Run, acting, phase, timed
 
 NO_ENV = ("{phase}: the data came with no env to roll out in, so nothing to do; what can be measured offline, "
           "what the distillation kept of its teachers on held-out transitions and the embedding probe, is in "
@@ -30,6 +30,20 @@ def checked_episodes(episodes: int | None, config: dict) -> int:
     if not 1 <= episodes <= MAX_EPISODES:
         raise BadInput(f"--episodes must be in [1, {MAX_EPISODES}], got {episodes}")
     return episodes
+
+
+# The policies a score is measured against: rolled out more often where the preset says so, since
+# every cell of a method's score divides by them.
+REFERENCES = ("teacher", "oracle", "random")
+
+
+def method_episodes(method: str, episodes: int | None, config: dict) -> int:
+    """Episodes per task for ``method``: ``episodes`` where given, else the preset's (its reference
+    episodes for the references)."""
+    if episodes is not None:
+        return checked_episodes(episodes, config)
+    settings = config["phases"]["evaluate"]
+    return settings.get("reference_episodes", settings["episodes"]) if method in REFERENCES else settings["episodes"]
 
 
 def sweep_tasks(config: dict) -> list[float]:
@@ -163,27 +177,29 @@ def random_policy(rng: np.random.Generator, max_action: float, act_dim: int) -> 
 
 def evaluation_methods(run: Run, tasks: list[float], seed: int) -> tuple[dict, sac.SAC]:
     """Each method's policy and the tasks it is evaluated on (the teachers and the oracle only on
-    the tasks they were trained on; tiMe and the context-free baselines everywhere), and the Batch
-    SAC baseline itself, whose value estimates are recorded too."""
+    the tasks they were trained on; tiMe and the run's baselines everywhere), and the Batch SAC
+    baseline itself where the run has it, whose value estimates are recorded too."""
     config = run.config
     _, act_dim, max_action = run.spaces()
     model = run.model()
     teachers = run.teachers()
-    batch_sac_agent = run.weights("Batch SAC baseline", "baselines/batch_sac.safetensors", sac.load_agent, 1)
     seen = [t for t in tasks if split_of(t, config) in ("train", "validation")]
     seen_rows = rows_of(seen, config["train_tasks"])
     rng = np.random.default_rng(seed)
     methods = {
         "tiMe": (EmbeddingLog(tiMe.ZeroShotAgent(model, len(tasks), seed)), tasks),
         "teacher": (MemorylessPolicy(lambda o: teachers.act(o, seen_rows)), seen),
-        "batch_sac": (MemorylessPolicy(lambda o: batch_sac_agent.act(o, deterministic=True)), tasks),
     }
-    if config["phases"]["extract"]["teacher"]["kind"] == "bcq":
+    batch_sac_agent = None
+    if "batch_sac" in run.baselines:
+        batch_sac_agent = run.weights("Batch SAC baseline", "baselines/batch_sac.safetensors", sac.load_agent, 1)
+        methods["batch_sac"] = (MemorylessPolicy(lambda o: batch_sac_agent.act(o, deterministic=True)), tasks)
+    if "bcq_merged" in run.baselines:
         bcq_merged = run.weights("merged BCQ baseline", "baselines/bcq_merged.safetensors", bcq.load_agent, 1)
         methods["bcq_merged"] = (MemorylessPolicy(bcq_merged.act), tasks)
-        if (run.path / "baselines" / "context_bcq.safetensors").exists():  # a run from before it has none
-            alternative = run.model("context_bcq baseline", "baselines/context_bcq.safetensors", context_bcq.load_model)
-            methods["context_bcq"] = (tiMe.ZeroShotAgent(alternative, len(tasks), seed), tasks)
+    if "context_bcq" in run.baselines:
+        alternative = run.model("context_bcq baseline", "baselines/context_bcq.safetensors", context_bcq.load_model)
+        methods["context_bcq"] = (tiMe.ZeroShotAgent(alternative, len(tasks), seed), tasks)
     if "oracle" in run.done():
         oracle = run.weights("oracle", "oracle/oracle.safetensors", tiMe.load_teachers, len(config["test_tasks"]))
         tested = [t for t in tasks if any(np.isclose(t, config["test_tasks"]))]
@@ -193,17 +209,19 @@ def evaluation_methods(run: Run, tasks: list[float], seed: int) -> tuple[dict, s
     return methods, batch_sac_agent
 
 
-def evaluate_tasks(run: Run, progress: Progress, tasks: list[float] | None = None,
-                   episodes: int | None = None) -> list[dict]:
+def evaluate_tasks(run: Run, progress: Progress, tasks: list[float] | None = None, episodes: int | None = None,
+                   parts_s: dict[str, float] | None = None) -> list[dict]:
     """Zero-shot evaluation of tiMe and the baselines on ``tasks`` (default: train, test and sweep
-    tasks, with tiMe's embeddings logged too); merges its records into eval/results.json."""
+    tasks, with tiMe's embeddings logged too); merges its records into eval/results.json. Each
+    method's rollout time goes to ``parts_s``."""
     if run.offline:
         raise BadInput(NO_ENV.format(phase="evaluate").replace("so nothing to do", "so no task to roll out in"))
     run.require("distill")
     config = run.config
     default_tasks = not tasks
     tasks = evaluation_tasks(config, tasks)
-    episodes = checked_episodes(episodes, config)
+    if episodes is not None:
+        checked_episodes(episodes, config)
     seed = run.seed("evaluate")
     methods, batch_sac_agent = evaluation_methods(run, tasks, seed)
     # the files this merges into, read before anything is rolled out: a damaged one stops it here
@@ -221,11 +239,12 @@ def evaluate_tasks(run: Run, progress: Progress, tasks: list[float] | None = Non
             progress.advance(bar)
             continue
         env_kwargs = [{config["parameter"]: t} for t in method_tasks]
-        result = run_episodes(policy, config["env_id"], env_kwargs, episodes, seed)
+        with timed(parts_s if parts_s is not None else {}, method):
+            result = run_episodes(policy, config["env_id"], env_kwargs, method_episodes(method, episodes, config), seed)
         for i, task in enumerate(method_tasks):
             returns = result["returns"][i]
             record = {"method": method, "task": float(task), "split": split_of(task, config),
-                      "episodes": episodes, "return_mean": float(returns.mean()),
+                      "episodes": len(returns), "return_mean": float(returns.mean()),
                       "return_std": float(returns.std()), "returns": returns.tolist(),
                       "discounted_return_mean": float(result["discounted_returns"][i].mean())}
             if "mean_velocity" in result:
@@ -253,10 +272,12 @@ def evaluate_tasks(run: Run, progress: Progress, tasks: list[float] | None = Non
 
 
 @phase("evaluate", needs="distill")
-def evaluate(run: Run, progress: Progress, episodes: int | None = None) -> None:
+def evaluate(run: Run, progress: Progress, episodes: int | None = None) -> dict | None:
     """The evaluate phase: ``evaluate_tasks`` on the default tasks (records for other tasks, from
-    ``evaluate_tasks`` alone, do not stand in for it)."""
+    ``evaluate_tasks`` alone, do not stand in for it). Returns each method's rollout time."""
     if run.offline:
         progress.note(NO_ENV.format(phase="evaluate"))
-        return
-    evaluate_tasks(run, progress, None, episodes)
+        return None
+    parts_s: dict[str, float] = {}
+    evaluate_tasks(run, progress, None, episodes, parts_s)
+    return {"parts_s": parts_s}

@@ -20,7 +20,17 @@ from bmrl.diagnostics import diagnose, fidelity, split_holdout
 from bmrl.errors import BadInput, checked
 from bmrl.evaluation import NO_ENV, MemorylessPolicy, checked_episodes, evaluate, evaluate_tasks, run_episodes
 from bmrl.progress import Progress
-from bmrl.run import Checkpoints, Run, json_bytes, phase, refuse_diverged, refuse_diverged_losses, report_every, save
+from bmrl.run import (
+    Checkpoints,
+    Run,
+    json_bytes,
+    phase,
+    refuse_diverged,
+    refuse_diverged_losses,
+    report_every,
+    save,
+    timed,
+)
 
 
 def rate(progress: Progress, bar, description: str) -> Callable[[int, dict], None]:
@@ -203,10 +213,10 @@ def teachers_work(progress: Progress, description: str, teacher: dict, batches, 
 
 
 @phase("extract")
-def extract(run: Run, progress: Progress) -> None:
-    """Phase 1: a teacher per MDP (BCQ; Batch SAC for the toy) and the Batch SAC baseline, on the
-    last ``recent_fraction`` of every batch (the teachers and both merged baselines alike; the
-    merged baselines, as the distillation, without the validation MDPs)."""
+def extract(run: Run, progress: Progress) -> dict:
+    """Phase 1: a teacher per MDP (BCQ; Batch SAC for the toy) and the run's baselines, on the last
+    ``recent_fraction`` of every batch (the teachers and the baselines alike; the baselines, as the
+    distillation, without the validation MDPs). Returns each part's wall time, for phases.json."""
     config = run.config
     settings = config["phases"]["extract"]
     batches = run.teacher_batches(progress)
@@ -215,28 +225,50 @@ def extract(run: Run, progress: Progress) -> None:
     description = f"extract: {'BCQ' if teacher['kind'] == 'bcq' else 'Batch SAC'} teachers"
     updates = teacher["bcq"]["updates"] if teacher["kind"] == "bcq" else teacher["updates"]
     agents = bcq if teacher["kind"] == "bcq" else sac
-    in_groups(run, progress, "extract-teachers", description, len(batches), updates, teachers_work,
-              lambda g, indices, shown, out: (shown, teacher, [batches[k] for k in indices], max_action,
-                                              group_seed(run, "teachers", g), config["device"], out),
-              "teachers/teachers.safetensors", agents.load_agent, agents.save_agent)
-
-    # The baseline that shows MDP mis-identification: Batch SAC on all batches merged, no task
-    # information. Every tenth of training, its value estimate at each train task's first state
-    # is set against the discounted return it actually gets there.
+    parts_s: dict[str, float] = {}
+    with timed(parts_s, "teachers"):
+        in_groups(run, progress, "extract-teachers", description, len(batches), updates, teachers_work,
+                  lambda g, indices, shown, out: (shown, teacher, [batches[k] for k in indices], max_action,
+                                                  group_seed(run, "teachers", g), config["device"], out),
+                  "teachers/teachers.safetensors", agents.load_agent, agents.save_agent)
     merged = {key: np.concatenate([batches[k][key] for k in run.distilled_rows]) for key in sac.BUFFER_KEYS}
+    if "batch_sac" in run.baselines:
+        with timed(parts_s, "batch_sac"):
+            merged_batch_sac(run, progress, merged, max_action)
+    if "bcq_merged" in run.baselines:
+        # The second context-free baseline: one BCQ with the teachers' settings, on all batches merged,
+        # at the distillation's compute (a run from before equal compute: at a teacher's).
+        cfg = settings.get("bcq_merged", teacher["bcq"])
+        with timed(parts_s, "bcq_merged"):
+            checkpoints = Checkpoints(run, progress, "extract-bcq_merged", cfg["updates"])
+            merged_bcq = train_bcq(progress, "extract: BCQ (merged)", [merged], cfg, max_action,
+                                   run.seed("bcq_merged"), config["device"], checkpoints, checkpoints.resume())
+            save("merged BCQ baseline", merged_bcq, bcq.save_agent, run.folder("baselines") / "bcq_merged.safetensors")
+    if "context_bcq" in run.baselines:
+        with timed(parts_s, "context_bcq"):
+            train_context_bcq(run, progress, [batches[k] for k in run.distilled_rows], max_action)
+    return {"parts_s": parts_s}
+
+
+def merged_batch_sac(run: Run, progress: Progress, merged: dict, max_action: float) -> None:
+    """The baseline that shows MDP mis-identification: Batch SAC on all batches merged, no task
+    information. Every tenth of training, its value estimate at each train task's first state is
+    set against the discounted return it actually gets there (curves/batch_sac_value.csv)."""
+    config = run.config
+    settings = config["phases"]["extract"]["batch_sac"]
     env_kwargs = [{config["parameter"]: task} for task in config["train_tasks"]]
     rows: list[str] = []
 
     def value_check(updates: int, agent: sac.SAC) -> None:
         result = run_episodes(MemorylessPolicy(lambda o: agent.act(o, deterministic=True)),
-                                   config["env_id"], env_kwargs, 1, run.seed("value_check"), agent.config.gamma)
+                              config["env_id"], env_kwargs, 1, run.seed("value_check"), agent.config.gamma)
         first_states = np.stack([t[0] for t in result["trajectories"]])
         for task, value, disc, ret in zip(config["train_tasks"], agent.value(first_states),
                                           result["discounted_returns"][:, 0], result["returns"][:, 0]):
             rows.append(f"{updates},{task:.6g},{value:.6g},{disc:.6g},{ret:.6g}")
 
-    checkpoints = Checkpoints(run, progress, "extract-batch_sac", settings["batch_sac"]["updates"], {"rows": rows})
-    baseline = train_batch_sac(progress, "extract: Batch SAC (merged)", [merged], settings["batch_sac"], max_action,
+    checkpoints = Checkpoints(run, progress, "extract-batch_sac", settings["updates"], {"rows": rows})
+    baseline = train_batch_sac(progress, "extract: Batch SAC (merged)", [merged], settings, max_action,
                                run.seed("batch_sac"), config["device"], None if run.offline else value_check, 10,
                                checkpoints, checkpoints.resume())
     save("Batch SAC baseline", baseline, sac.save_agent, run.folder("baselines") / "batch_sac.safetensors")
@@ -244,25 +276,24 @@ def extract(run: Run, progress: Progress) -> None:
         run.folder("curves")
         run.write("curves/batch_sac_value.csv", "\n".join(["updates,task,value_estimate,discounted_return,return",
                                                            *rows]) + "\n")
-    if teacher["kind"] == "bcq":
-        # The second context-free baseline: one BCQ, with the teachers' settings, on all batches merged.
-        checkpoints = Checkpoints(run, progress, "extract-bcq_merged", teacher["bcq"]["updates"])
-        merged_bcq = train_bcq(progress, "extract: BCQ (merged)", [merged], teacher["bcq"], max_action,
-                               run.seed("bcq_merged"), config["device"], checkpoints, checkpoints.resume())
-        save("merged BCQ baseline", merged_bcq, bcq.save_agent, run.folder("baselines") / "bcq_merged.safetensors")
-        # The direct alternative to the distillation: tiMe's network trained by BCQ's losses end to end.
-        cfg = tiMe.TiMeConfig(**config["phases"]["distill"])
-        checkpoints = Checkpoints(run, progress, "extract-context_bcq", cfg.updates)
-        bar = progress.bar("extract: context_bcq", cfg.updates)
 
-        def on_progress(update: int, info: dict) -> None:
-            refuse_diverged_losses("context_bcq", update, info)
-            progress.update(bar, update, f"critic loss {info['critic']:.3g}")
 
-        model = context_bcq.train([batches[k] for k in run.distilled_rows], max_action, cfg,
-                                  bcq.BCQConfig(**teacher["bcq"]), run.seed("context_bcq"), config["device"],
-                                  on_progress, report_every(cfg.updates), checkpoints, checkpoints.resume())
-        save("context_bcq baseline", model, context_bcq.save_model, run.folder("baselines") / "context_bcq.safetensors")
+def train_context_bcq(run: Run, progress: Progress, batches: list[dict], max_action: float) -> None:
+    """The direct alternative to the distillation: tiMe's network trained by BCQ's losses end to end,
+    at the distillation's settings and budget, with the teachers' BCQ settings."""
+    config = run.config
+    cfg = tiMe.TiMeConfig(**config["phases"]["distill"])
+    checkpoints = Checkpoints(run, progress, "extract-context_bcq", cfg.updates)
+    bar = progress.bar("extract: context_bcq", cfg.updates)
+
+    def on_progress(update: int, info: dict) -> None:
+        refuse_diverged_losses("context_bcq", update, info)
+        progress.update(bar, update, f"critic loss {info['critic']:.3g}")
+
+    model = context_bcq.train(batches, max_action, cfg, bcq.BCQConfig(**config["phases"]["extract"]["teacher"]["bcq"]),
+                              run.seed("context_bcq"), config["device"], on_progress, report_every(cfg.updates),
+                              checkpoints, checkpoints.resume())
+    save("context_bcq baseline", model, context_bcq.save_model, run.folder("baselines") / "context_bcq.safetensors")
 
 
 @phase("distill", needs="extract")

@@ -138,7 +138,8 @@ def plot_oracle_curves(run: Path, out: Path) -> Path | None:
     for ax, task in zip(axes[0], tasks):
         rows = curve[np.isclose(curve[:, 1], task)]
         ax.plot(rows[:, 0], rows[:, 2], "k-", label="SAC from scratch (oracle)")
-        for method, style in (("tiMe", "-"), ("batch_sac", "--"), ("bcq_merged", "-."), ("random", ":")):
+        for method, style in (("tiMe", "-"), ("context_bcq", (0, (5, 1, 1, 1))), ("batch_sac", "--"),
+                              ("bcq_merged", "-."), ("random", ":")):
             got = [r for r in records if r["method"] == method and np.isclose(r["task"], task, atol=1e-4)]
             if got:
                 ax.axhline(got[0]["return_mean"], ls=style, lw=1.5, color=f"C{METHOD_ORDER.index(method)}",

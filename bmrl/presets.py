@@ -50,6 +50,9 @@ THERMOSTAT_DEFAULT = dict(  # no paper budget; docs/presets.md#thermostat
                  model_width=16, q_width=64, generator_layers=2, generator_width=64, perturbation_layers=2,
                  perturbation_width=64, batch_per_task=32, updates=8_000, lr=1e-3, cosine_decay=True),
     episodes=5)
+# Every method 5 episodes per task, the references a score divides by (teacher, oracle, random) 10:
+# single cells moved by up to 0.4 between evaluations at 2 (docs/diagnosis.md#episodes).
+MUJOCO_EPISODES = dict(episodes=5, reference_episodes=10)
 # The oracle always gets the collect phase's budget (docs/presets.md#oracle-budget).
 PRESETS: dict[str, dict[str, dict]] = {
     "smoke": {
@@ -79,7 +82,7 @@ PRESETS: dict[str, dict[str, dict]] = {
                          eval_every=5_000),  # 256 wide, 1 update a step; docs/presets.md#cpu-budgets
             teacher=dict(hidden1=128, hidden2=128, vae_hidden=128, updates=20_000),  # Fujimoto: 400-300, VAE 750
             batch_sac=dict(hidden=128), batch_sac_updates=10_000,
-            distill=dict(PAPER_TIME["hopper"], **HOPPER_DISTILL), episodes=2),
+            distill=dict(PAPER_TIME["hopper"], **HOPPER_DISTILL), **MUJOCO_EPISODES),
         "halfcheetah": dict(
             collect=dict(total_steps=60_000, learning_starts=2_000, hidden=128, update_ratio=0.5,  # docs/presets.md
                          eval_every=2_000),  # #cpu-budgets
@@ -89,7 +92,7 @@ PRESETS: dict[str, dict[str, dict]] = {
             distill=dict(HALFCHEETAH_DISTILL, embedding_dim=64,
                          encoder_layers=2, encoder_width=128, q_layers=3, q_width=128,  # paper: f 7x512, Q_S 8x512
                          test_context="episode"),  # paper: the last transition; docs/presets.md#whole-episode-context
-            episodes=2,
+            **MUJOCO_EPISODES,
             precision="bf16",  # where the hardware has bf16 units; docs/presets.md#bf16
             recent_fraction=0.5),  # the later half of each buffer; docs/presets.md#later-half-data
         "thermostat": THERMOSTAT_DEFAULT,
@@ -103,11 +106,11 @@ PRESETS: dict[str, dict[str, dict]] = {
         "hopper": dict(
             collect=dict(total_steps=1_000_000, learning_starts=1_000, eval_every=10_000),
             teacher=dict(updates=100_000), batch_sac=dict(), batch_sac_updates=100_000,
-            distill=dict(PAPER_TIME["hopper"], updates=200_000), episodes=5),
+            distill=dict(PAPER_TIME["hopper"], updates=200_000), **MUJOCO_EPISODES),
         "halfcheetah": dict(
             collect=dict(total_steps=60_000, learning_starts=1_000, eval_every=2_000),
             teacher=dict(updates=50_000), batch_sac=dict(), batch_sac_updates=50_000,
-            distill=dict(PAPER_TIME["halfcheetah"], updates=200_000), episodes=5),
+            distill=dict(PAPER_TIME["halfcheetah"], updates=200_000), **MUJOCO_EPISODES),
         "thermostat": dict(  # no paper budget: appendix-B sizes; docs/presets.md#thermostat
             collect=dict(total_steps=20_000, learning_starts=1_000, eval_every=1_000),
             teacher=dict(updates=50_000), batch_sac=dict(), batch_sac_updates=50_000,
@@ -152,8 +155,30 @@ def phase_settings(preset: str, family: str, precision: str = "fp32") -> dict:
             "updates": p["batch_sac_updates"], "sac": asdict(replace(sac_config, **p["batch_sac"]))},
             "recent_fraction": p.get("recent_fraction", 1.0)},
         "distill": asdict(replace(tiMe.TiMeConfig(precision=precision), **p["distill"])),
-        "evaluate": {"episodes": p["episodes"]},
+        "evaluate": {"episodes": p["episodes"], "reference_episodes": p.get("reference_episodes", p["episodes"])},
     }
+
+
+def at_equal_compute(phases: dict, distilled_mdps: int) -> dict:
+    """``phases`` with the merged baselines (Batch SAC, and merged BCQ where the teachers are BCQ)
+    seeing at least the distillation's transitions, updates x minibatch, on ``distilled_mdps`` MDPs'
+    data: as many updates as the distillation, or more, and a minibatch as large as it takes. Their
+    widths are the teachers' in every preset (tests/test_report.py checks that)."""
+    distill = phases["distill"]
+    samples = distill["updates"] * distill["batch_per_task"] * distilled_mdps
+
+    def budget(updates: int, batch_size: int) -> dict:
+        updates = max(updates, distill["updates"])
+        return {"updates": updates, "batch_size": max(batch_size, -(-samples // updates))}
+
+    extract = phases["extract"]
+    batch_sac = budget(extract["batch_sac"]["updates"], extract["batch_sac"]["sac"]["batch_size"])
+    out = {**extract, "batch_sac": {"updates": batch_sac["updates"],
+                                    "sac": {**extract["batch_sac"]["sac"], "batch_size": batch_sac["batch_size"]}}}
+    teacher = extract["teacher"]
+    if teacher["kind"] == "bcq":
+        out["bcq_merged"] = {**teacher["bcq"], **budget(teacher["bcq"]["updates"], teacher["bcq"]["batch_size"])}
+    return {**phases, "extract": out}
 
 
 # What each phase adds to the run's seed, so that no two phases draw the same random numbers; one pair

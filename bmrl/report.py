@@ -17,6 +17,19 @@ from rich import box
 from rich.table import Table
 
 METHOD_ORDER = ["tiMe", "teacher", "oracle", "batch_sac", "bcq_merged", "context_bcq", "random"]
+# The comparisons a run may train beside tiMe (``--baselines``); the last two need BCQ teachers.
+BASELINES = ("batch_sac", "bcq_merged", "context_bcq")
+
+
+def usable_baselines(teacher_kind: str) -> list[str]:
+    return [name for name in BASELINES if teacher_kind == "bcq" or name == "batch_sac"]
+
+
+def missing_comparisons(rows: list[dict], config: dict) -> list[str]:
+    """The baselines the run's teachers allow that it has no results of (left out by ``--baselines``,
+    or a run from before they existed)."""
+    have = {row["method"] for row in rows}
+    return [name for name in usable_baselines(config["phases"]["extract"]["teacher"]["kind"]) if name not in have]
 
 
 def families_table(families) -> Table:
@@ -208,6 +221,8 @@ def results_table(run: Path, config: dict) -> Table:
                           + ("; teacher on a test task: interpolated, what a distillation that kept everything "
                              "would earn" if any(r.get("interpolated") for r in rows) else "")
                           + (f"; tiMe's {left_out}" if left_out else "; no task left out of a mean")
+                          + (f"; no comparison with {', '.join(missing)}: the run has none"
+                             if (missing := missing_comparisons(rows, config)) else "")
                           + "; sp: a test task's distance to the nearest train task, in train-task spacings; "
                           "updates and samples: each trained method's gradient updates and the transitions they saw")
     table.add_column("method")
@@ -246,11 +261,12 @@ def budgets(config: dict) -> dict[str, tuple[int, int, str]]:
         "updates": extract["teacher"]["updates"], "batch_size": extract["teacher"]["sac"]["batch_size"]}
     distilled = config["mdps"] - len(config.get("validation_tasks", []))
     tiMe = (distill["updates"], distill["updates"] * distill["batch_per_task"] * distilled, "")
+    merged_bcq = extract.get("bcq_merged", teacher)  # a run from before equal compute: a teacher's budget
     out = {"tiMe": tiMe, "teacher": (teacher["updates"], teacher["updates"] * teacher["batch_size"], " per MDP"),
            "batch_sac": (extract["batch_sac"]["updates"],
                          extract["batch_sac"]["updates"] * extract["batch_sac"]["sac"]["batch_size"], "")}
     if extract["teacher"]["kind"] == "bcq":
-        out["bcq_merged"] = (teacher["updates"], teacher["updates"] * teacher["batch_size"], "")
+        out["bcq_merged"] = (merged_bcq["updates"], merged_bcq["updates"] * merged_bcq["batch_size"], "")
         out["context_bcq"] = tiMe
     return out
 

@@ -10,6 +10,7 @@ folder's bookkeeping and a network that diverged each stop the command with one 
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import functools
 import io
@@ -36,8 +37,9 @@ from bmrl import machine as host
 from bmrl.batched import select_agents
 from bmrl.errors import BadInput, cannot_write, checked
 from bmrl.families import MAX_MDPS, env_family, family_of, file_name, parse_tasks, refuse_test_on_train
-from bmrl.presets import GROUP_SEED_STRIDE, PRESETS, SEED_OFFSETS, phase_settings
+from bmrl.presets import GROUP_SEED_STRIDE, PRESETS, SEED_OFFSETS, at_equal_compute, phase_settings
 from bmrl.progress import Progress
+from bmrl.report import BASELINES, usable_baselines
 
 # The most episodes per task an evaluation may ask for: a typo fails at once instead of never ending.
 MAX_EPISODES = 1000
@@ -100,7 +102,9 @@ def check_phase_settings(path: Path, phases: dict) -> None:
                  ("distill", tiMe.TiMeConfig, phases["distill"])]
         parts.append(("extract.teacher.bcq", bcq.BCQConfig, teacher["bcq"]) if teacher["kind"] == "bcq" else
                      ("extract.teacher.sac", sac.SACConfig, teacher["sac"]))
-        episodes, fraction = phases["evaluate"]["episodes"], phases["extract"]["recent_fraction"]
+        if "bcq_merged" in phases["extract"]:  # a run from before equal compute trains it as a teacher
+            parts.append(("extract.bcq_merged", bcq.BCQConfig, phases["extract"]["bcq_merged"]))
+        evaluate, fraction = phases["evaluate"], phases["extract"]["recent_fraction"]
     except (KeyError, TypeError) as e:
         why = f"no {e}" if isinstance(e, KeyError) else e
         raise BadInput(f"{path}/config.json: its phase settings are damaged ({why}): restore them, "
@@ -118,10 +122,29 @@ def check_phase_settings(path: Path, phases: dict) -> None:
     for name, value in counts.items():
         if not whole_number(value) or value < 1:
             raise BadInput(f"{path}/config.json: phases.{name} must be a whole number of at least 1, got {value!r}")
-    if not whole_number(episodes) or not 1 <= episodes <= MAX_EPISODES:
-        raise BadInput(f"{path}/config.json: phases.evaluate.episodes must be in [1, {MAX_EPISODES}], got {episodes!r}")
+    for key in ("episodes", "reference_episodes"):
+        episodes = evaluate.get(key, 1)  # a run from before reference episodes has none
+        if not whole_number(episodes) or not 1 <= episodes <= MAX_EPISODES:
+            raise BadInput(f"{path}/config.json: phases.evaluate.{key} must be in [1, {MAX_EPISODES}], "
+                           f"got {episodes!r}")
     if not (whole_number(fraction) or isinstance(fraction, float)) or not 0 < fraction <= 1:
         raise BadInput(f"{path}/config.json: phases.extract.recent_fraction must be in (0, 1], got {fraction!r}")
+
+
+def parse_baselines(text: str, teacher_kind: str) -> list[str]:
+    """``--baselines``: all (those the family's teachers allow), none, or a comma-separated list."""
+    usable = usable_baselines(teacher_kind)
+    if text.strip() in ("all", "none"):
+        return usable if text.strip() == "all" else []
+    names = [name.strip() for name in text.split(",")]
+    unknown = [name for name in names if name not in BASELINES]
+    if unknown:
+        raise BadInput(f"--baselines: unknown {', '.join(map(repr, unknown))}; give all, none, or some of "
+                       f"{', '.join(BASELINES)}")
+    if any(name not in usable for name in names):
+        raise BadInput(f"--baselines {text}: bcq_merged and context_bcq need BCQ teachers, and this family's are "
+                       "Batch SAC; give batch_sac or none")
+    return [name for name in usable if name in names]
 
 
 def refuse_diverged(name: str, network: torch.nn.Module) -> None:
@@ -201,14 +224,17 @@ class Run:
     @classmethod
     def prepare(cls, family: str | envs.Family, mdps: int | None, preset: str, seed: int, device: str,
                 out: Path | None, precision: str = "auto", train_tasks: list[float] | None = None,
-                extra: dict | None = None, groups: int = 1, validation_mdps: int = 0) -> Run:
+                extra: dict | None = None, groups: int = 1, validation_mdps: int = 0,
+                baselines: str = "all") -> Run:
         """Validate the request and create (or reopen, for a resume) the run folder and its config.
         ``groups``: the per-MDP phases in that many groups of MDPs, each a model with a seed of its own.
         ``family`` is a built-in family's name or a family from any env (``env_family``), whose
         description the config keeps. ``train_tasks`` (default: the family's N evenly spaced) and
         ``extra`` keys of the config are for data that comes from elsewhere (``data.py``).
         ``validation_mdps``: that many train MDPs, evenly spaced and never the ends, whose data and
-        teachers are made but which the distillation and the merged baselines never see."""
+        teachers are made but which the distillation and the merged baselines never see.
+        ``baselines``: which of BASELINES to train beside tiMe (``parse_baselines``); the merged ones
+        at the distillation's compute (``at_equal_compute``)."""
         if isinstance(family, envs.Family):
             fam = family
             extra = {**(extra or {}), "family_spec": {**asdict(fam), "test_tasks": list(fam.test_tasks)}}
@@ -247,6 +273,8 @@ class Run:
         refuse_test_on_train(fam, config["train_tasks"], config["test_tasks"])
         config["validation_mdps"] = validation_mdps
         config["validation_tasks"] = validation_tasks(config["train_tasks"], validation_mdps)
+        config["phases"] = at_equal_compute(config["phases"], n - len(config["validation_tasks"]))
+        config["baselines"] = parse_baselines(baselines, config["phases"]["extract"]["teacher"]["kind"])
         if "imported" in config:  # the order of someone else's data says nothing of when it was gathered
             config["phases"]["extract"]["recent_fraction"] = 1.0
         if out.exists() and not out.is_dir():
@@ -255,8 +283,10 @@ class Run:
             existing = read_config(out)
             if requested == "auto":  # resuming with the default keeps the run's own precision
                 config["precision"] = existing["precision"]
-            keys = ("family", "mdps", "preset", "seed", "precision", "family_spec", "groups", "validation_tasks")
+            keys = ("family", "mdps", "preset", "seed", "precision", "family_spec", "groups", "validation_tasks",
+                    "baselines")
             existing.setdefault("validation_tasks", [])  # a run made before validation MDPs existed
+            existing.setdefault("baselines", cls(out, existing).baselines)
             if any(existing.get(key) != config.get(key) for key in keys):
                 held = ", ".join(f"{key}={existing.get(key)}" for key in keys if key in existing)
                 raise BadInput(f"--out {out} holds another run ({held}); choose another folder")
@@ -348,6 +378,16 @@ class Run:
         all but the validation MDPs."""
         held = self.config.get("validation_tasks", [])
         return [k for k, t in enumerate(self.config["train_tasks"]) if not np.isclose(t, held).any()]
+
+    @property
+    def baselines(self) -> list[str]:
+        """The baselines the run trains and evaluates beside tiMe; for a run from before
+        ``--baselines``, those its extract phase made (all, before it ran)."""
+        if "baselines" in self.config:
+            return self.config["baselines"]
+        if "extract" not in self.done():
+            return parse_baselines("all", self.config["phases"]["extract"]["teacher"]["kind"])
+        return [name for name in BASELINES if (self.path / "baselines" / f"{name}.safetensors").exists()]
 
     def seed(self, name: str) -> int:
         """The seed of one part of the run: the run's seed plus that part's offset."""
@@ -548,10 +588,10 @@ def phase(name: str, needs: str | None = None, note: str = "{name}: already done
             cluster.keep_freed_memory()
             start = time.perf_counter()
             try:
-                body(run, progress, **options)
+                extra = body(run, progress, **options)  # what the phase adds to its mark: its parts' times
             except OSError as e:  # what the phase wrote before stays; it is not marked done
                 raise BadInput(f"{name}: {cannot_write(e)}") from None
-            run.mark_done(name, time.perf_counter() - start)
+            run.mark_done(name, time.perf_counter() - start, **(extra or {}))
             for checkpoint in (run.path / "checkpoints").glob(f"{name}*.safetensors"):
                 checkpoint.unlink()
             for part in (run.path / "groups").glob(f"{name}*"):  # the groups' marks and files, now merged
@@ -560,6 +600,14 @@ def phase(name: str, needs: str | None = None, note: str = "{name}: already done
                 (run.path / "groups").rmdir()
         return run_phase
     return wrap
+
+
+@contextlib.contextmanager
+def timed(parts_s: dict[str, float], name: str):
+    """Adds the block's wall time to ``parts_s[name]``."""
+    start = time.perf_counter()
+    yield
+    parts_s[name] = round(parts_s.get(name, 0.0) + time.perf_counter() - start, 2)
 
 
 def save(name: str, network: torch.nn.Module, save_file, path: Path) -> None:
@@ -588,7 +636,7 @@ def how_to_run(checkpoint_every: float = CHECKPOINT_EVERY_S, engine: str = "seri
 
 
 START_OPTIONS = ("family", "env_id", "task_kwarg", "tasks", "test_tasks", "mdps", "preset", "seed", "device", "out",
-                 "precision", "groups", "validation_mdps")
+                 "precision", "groups", "validation_mdps", "baselines")
 
 
 def validation_tasks(train: list[float], k: int) -> list[float]:
@@ -606,7 +654,7 @@ def validation_tasks(train: list[float], k: int) -> list[float]:
 
 def start(family: str | None, env_id: str | None, task_kwarg: str | None, tasks: str | None, test_tasks: str | None,
           mdps: int | None, preset: str, seed: int, device: str, out: Path | None, precision: str, groups: int,
-          validation_mdps: int = 0, asked: dict | None = None) -> Run:
+          validation_mdps: int = 0, baselines: str = "all", asked: dict | None = None) -> Run:
     """A run of a built-in family, or of the family from ``env_id``; with neither, the run that
     ``out`` holds, on its own settings, or else a new run of ``point``. ``asked``: the settings the
     command line gave, which a resumed run must hold too."""
@@ -615,8 +663,11 @@ def start(family: str | None, env_id: str | None, task_kwarg: str | None, tasks:
             raise BadInput("--task-kwarg, --tasks and --test-tasks go with --env-id")
         if family is not None or out is None or not (out / "config.json").is_file():
             return Run.prepare(family or "point", mdps, preset, seed, device, out, precision, groups=groups,
-                               validation_mdps=validation_mdps)
+                               validation_mdps=validation_mdps, baselines=baselines)
         run = Run.open(out, device)
+        if "baselines" in (asked or {}):  # the run keeps a list, the command line gives its text
+            kind = run.config["phases"]["extract"]["teacher"]["kind"]
+            asked = {**asked, "baselines": parse_baselines(baselines, kind)}
         # a resume goes on with the run's own settings: one asked for on top would be ignored
         differ = {key: value for key, value in (asked or {}).items() if run.config.get(key) != value}
         if differ:
@@ -629,4 +680,4 @@ def start(family: str | None, env_id: str | None, task_kwarg: str | None, tasks:
     train = None if tasks is None else parse_tasks(tasks, "--tasks")
     test = None if test_tasks is None else parse_tasks(test_tasks, "--test-tasks")
     return Run.prepare(env_family(env_id, task_kwarg, train, test), mdps, preset, seed, device, out, precision,
-                       train_tasks=train, groups=groups, validation_mdps=validation_mdps)
+                       train_tasks=train, groups=groups, validation_mdps=validation_mdps, baselines=baselines)
