@@ -1,5 +1,5 @@
-"""The core-maths tests (tests/test_core_maths.py, the scores of tests/test_report.py) against a
-deliberately broken version of the code each checks:
+"""The core-maths tests (tests/test_core_maths.py, the scores of tests/test_report.py, the budgets
+and baselines of tests/test_baselines.py) against a deliberately broken version of the code each checks:
 the line is replaced, the test run, the file restored. Every line printed should say FAILS.
 
     python bench/broken_versions.py
@@ -34,8 +34,14 @@ BROKEN = [  # (file, the right line, a broken one, the test that must catch it)
      "return SplitScore(float(np.mean(scores)) if scores else None,", "no_better_than_random"),  # mean, not ratio
     ("bmrl/report.py", "for r in chosen if r[ratio_key] is None]", "for r in chosen if False]",
      "no_better_than_random"),  # a left-out task not counted
+    ("bmrl/run.py", 'config["phases"] = at_equal_compute(config["phases"], n - len(config["validation_tasks"]))',
+     'config["phases"] = config["phases"]', "teachers_widths"),  # the merged baselines at their own budgets
+    ("bmrl/phases.py", 'if "batch_sac" in run.baselines:', "if True:", "only_the_baselines"),  # --baselines ignored
+    ("bmrl/evaluation.py", 'return settings.get("reference_episodes", settings["episodes"]) if method in REFERENCES',
+     'return settings["episodes"] if method in REFERENCES', "only_the_baselines"),  # references on fewer episodes
 ]
-TEST_FILES = {"differ_by_task": "tests/test_report.py", "no_better_than_random": "tests/test_report.py"}
+TEST_FILES = {"differ_by_task": "tests/test_report.py", "no_better_than_random": "tests/test_report.py",
+              "teachers_widths": "tests/test_baselines.py", "only_the_baselines": "tests/test_baselines.py"}
 for name, right, wrong, test in BROKEN:
     path = ROOT / name
     source = path.read_text()
