@@ -4,7 +4,8 @@
 
 Every figure comes from the runs' own files (eval/results.json scored as ``bmrl report`` scores it,
 phases.json's wall times and processors, config.json's settings and versions); none is typed. A run
-of another preset than ``default`` is refused: RESULTS.md holds the defaults only.
+of another preset than ``default``, or whose settings are not today's defaults, is refused: RESULTS.md
+holds today's defaults only.
 """
 
 from __future__ import annotations
@@ -24,9 +25,27 @@ import envs  # noqa: E402
 import sac  # noqa: E402
 from bmrl import report  # noqa: E402
 from bmrl.errors import BadInput  # noqa: E402
+from bmrl.presets import at_equal_compute, phase_settings  # noqa: E402
 from bmrl.run import Run  # noqa: E402
 
 METHODS = ("tiMe", "context_bcq", "teacher", "batch_sac", "bcq_merged")
+PHASE_ORDER = ("collect", "extract", "distill", "oracle", "evaluate", "diagnose")
+
+
+def not_todays_defaults(run: Run) -> list[str]:
+    """The phase settings in which ``run`` differs from today's default preset for its family."""
+    config = run.config
+    today = at_equal_compute(phase_settings("default", config["family"], config["precision"]),
+                             config["mdps"] - len(config.get("validation_tasks", [])))
+    flat = [(f"{phase}.{key}", value) for phase, settings in today.items() for key, value in flatten(settings)]
+    held = dict((f"{phase}.{key}", value) for phase, settings in config["phases"].items()
+                for key, value in flatten(settings))
+    return [key for key, value in flat if held.get(key) != value]
+
+
+def flatten(settings: dict, prefix: str = "") -> list[tuple[str, object]]:
+    return [pair for key, value in settings.items() for pair in
+            (flatten(value, f"{prefix}{key}.") if isinstance(value, dict) else [(f"{prefix}{key}", value)])]
 SPLITS = ("train", "validation", "sweep")
 
 
@@ -47,9 +66,29 @@ def run_figures(run: Run) -> dict:
     figures["left_out"] = report.left_out_note({split: report.split_score(tiMe_rows, split) for split in SPLITS})
     done = run.done()
     figures["wall_min"] = sum(mark["wall_s"] for mark in done.values()) / 60
+    figures["phase_min"] = {phase: mark["wall_s"] / 60 for phase, mark in done.items()}
+    figures["baselines_min"] = {phase: sum(s for part, s in mark.get("parts_s", {}).items()
+                                           if part in report.BASELINES) / 60 for phase, mark in done.items()}
+    figures["missing"] = report.missing_comparisons(rows, run.config)
     figures["machines"] = sorted({mark.get("machine", "?") for mark in done.values()})
     figures["finished"] = max(mark.get("finished", "") for mark in done.values())[:10]
     return figures
+
+
+def wall_line(figures: list[dict]) -> str:
+    """Each phase's wall time (mean over runs), and what the baselines took of extract and evaluate."""
+    parts = []
+    for phase in PHASE_ORDER:
+        minutes = [f["phase_min"][phase] for f in figures if phase in f["phase_min"]]
+        if not minutes:
+            continue
+        extra = [f["baselines_min"][phase] for f in figures if phase in f["baselines_min"]]
+        parts.append(f"{phase} {np.mean(minutes):.1f}" + (f" (baselines {np.mean(extra):.1f})" if any(extra) else ""))
+    total = np.mean([f["wall_min"] for f in figures])
+    added = np.mean([sum(f["baselines_min"].values()) for f in figures])
+    return (f"- wall time per run, minutes (mean over runs): {', '.join(parts)}; all phases {total:.1f}, of which "
+            f"the baselines batch_sac, bcq_merged and context_bcq {added:.1f} (trained in extract, rolled out in "
+            "evaluate)")
 
 
 def family_section(family: str, runs: list[Run]) -> list[str]:
@@ -60,21 +99,32 @@ def family_section(family: str, runs: list[Run]) -> list[str]:
     validation = config.get("validation_tasks")
     title = f"## {family}, {config['mdps']} MDPs"
     title += f", {len(validation)} of them validation MDPs held out of training" if validation else ""
-    header = ["test vs oracle", "lowest test cell", *(f"{split} vs teachers" for split in held)]
+    header = ["test vs oracle", "lowest test cell", *(f"{split} vs teachers" for split in held), "updates",
+              "samples"]
     lines = [title, "", "| method | " + " | ".join(header) + " |", "| --- " * (len(header) + 1) + "|"]
+    budget = report.budgets(config)
     for method in METHODS:
         cells = [report.spread([f[method][key] for f in figures if f[method][key] is not None])
                  for key in ("test", "lowest", *held)]
         if any(cells):
-            lines.append(f"| {method} | " + " | ".join(cells) + " |")
-    walls = [f["wall_min"] for f in figures]
+            updates, samples, of = budget.get(method, (0, 0, ""))
+            lines.append(f"| {method} | " + " | ".join(cells) + f" | {report.count(updates)} | "
+                         f"{report.count(samples)}{of} |")
     versions = {run.config["versions"].get("bmrl", "unrecorded") for run in runs}
-    wall = f"{walls[0]:.1f}" if len(walls) == 1 else f"{min(walls):.1f}-{max(walls):.1f}"
-    lines += ["", f"- seeds {', '.join(map(str, seeds))}; wall time {wall} min per run (all phases)",
+    validation_option = f" --validation-mdps {len(validation)}" if validation else ""
+    lines += ["", f"- seeds {', '.join(map(str, seeds))}; each cell's (n) counts the seeds that have it",
+              wall_line(figures),
               f"- CPU: {'; '.join(sorted({m for f in figures for m in f['machines']}))}",
               f"- commit: {', '.join(sorted(versions))}; precision {config['precision']}; "
               f"finished {', '.join(sorted({f['finished'] for f in figures}))}",
-              f"- command: `bmrl run {family} --mdps {config['mdps']} --seed S` (S = {', '.join(map(str, seeds))})"]
+              f"- command: `bmrl run {family} --mdps {config['mdps']}{validation_option} --seed S` "
+              f"(S = {', '.join(map(str, seeds))})"]
+    lines += [f"- seed {run.config['seed']}: {', '.join(run.config['copied_from']['parts'])} copied from "
+              f"{run.config['copied_from']['run']} (commit {run.config['copied_from']['commit']}; "
+              f"{run.config['copied_from']['why']}); their wall times are that run's"
+              for run in runs if "copied_from" in run.config]
+    lines += [f"- seed {run.config['seed']} has no {', '.join(f['missing'])}" for run, f in zip(runs, figures)
+              if f["missing"]]
     lines += [f"- seed {run.config['seed']}, tiMe's per-task means leave out: {f['left_out']}"
               for run, f in zip(runs, figures) if f["left_out"]] + [""]
     return lines
@@ -88,11 +138,18 @@ def main(argv: list[str] | None = None) -> None:
     by_family: dict[str, list[Run]] = {}
     try:
         for path in args.runs:
-            run = Run.open(path, "cpu")
+            run = Run.open(path, "cpu", lock=False)
             run.require("evaluate")
             if run.config["preset"] != "default":
                 raise BadInput(f"{path} is of preset {run.config['preset']}; RESULTS.md holds the defaults only")
-            by_family.setdefault(run.config["family"], []).append(run)
+            if differ := not_todays_defaults(run):
+                raise BadInput(f"{path}'s settings are not today's defaults ({', '.join(differ[:4])}"
+                               f"{', ...' if len(differ) > 4 else ''}); RESULTS.md holds today's defaults only")
+            others = by_family.setdefault(run.config["family"], [])
+            if others and (others[0].config["mdps"], others[0].config.get("validation_tasks", [])) != (
+                    run.config["mdps"], run.config.get("validation_tasks", [])):
+                raise BadInput(f"{path} has other MDPs than {others[0].path}; give one setting per family")
+            others.append(run)
     except BadInput as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
@@ -101,8 +158,11 @@ def main(argv: list[str] | None = None) -> None:
              f"{len(args.runs)} run folder(s); nothing here is typed by hand. Each cell is the mean ± sample std "
              "over seeds (n). A split's score is its ratio of sums, Σ(R - R_random) / Σ(R_reference - R_random) "
              "over its tasks; the reference is the oracle (SAC from scratch on that task) for the test tasks, the "
-             "teachers' return (interpolated between train tasks) for train and sweep; the lowest test cell is "
-             "one task's (R - R_random) / (R_oracle - R_random).", ""]
+             "teachers' return for train and validation (a validation MDP's own teacher, which is all of its "
+             "that any method saw) and, interpolated between train tasks, for the sweep; the lowest test cell is "
+             "one task's (R - R_random) / (R_oracle - R_random). updates and samples: each method's gradient "
+             "updates and the transitions it saw (updates x minibatch); the merged baselines get at least the "
+             "distillation's.", ""]
     for family, runs in by_family.items():
         lines += family_section(family, runs)
     missing = [family for family in envs.FAMILIES if family not in by_family]

@@ -1,0 +1,103 @@
+"""context_bcq recipes compared on one run's validation MDPs: the recipe is chosen where no method
+trained, never on a test task.
+
+For each recipe (overrides of the teachers' BCQ settings that context_bcq trains with, and under
+"distill" of the distillation's settings it shares), from the run's own seed: context_bcq trained on
+the run's distilled MDPs as the extract phase trains it, then rolled out zero-shot on the validation
+and train tasks as ``bmrl evaluate`` rolls it out (same seed, same episodes). Each split's score is
+the ratio of sums against the run's own teacher and random records (eval/results.json), as the
+report scores it. A recipe whose overrides are empty is the run's own model, read, not trained again.
+The run folder is read, never written.
+
+Run from the repo root, on an idle machine, on an evaluated run with validation MDPs:
+
+    python bench/context_bcq_recipes.py RUN --recipe run '{}' --recipe lr1e-3 '{"lr": 0.001}' [--out FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import bcq  # noqa: E402
+import tiMe  # noqa: E402
+from bmrl import context_bcq, report  # noqa: E402
+from bmrl.errors import BadInput  # noqa: E402
+from bmrl.evaluation import method_episodes, run_episodes, split_of  # noqa: E402
+from bmrl.run import Run  # noqa: E402
+
+
+def trained(run: Run, overrides: dict) -> context_bcq.ContextBCQ:
+    """context_bcq with ``overrides``, trained as the extract phase trains it."""
+    if not overrides:
+        return run.model("context_bcq baseline", "baselines/context_bcq.safetensors", context_bcq.load_model)
+    overrides = dict(overrides)
+    distill = replace(tiMe.TiMeConfig(**run.config["phases"]["distill"]), **overrides.pop("distill", {}))
+    teacher = replace(bcq.BCQConfig(**run.config["phases"]["extract"]["teacher"]["bcq"]), **overrides)
+    batches = run.teacher_batches()
+    _, _, max_action = run.spaces()
+    return context_bcq.train([batches[k] for k in run.distilled_rows], max_action, distill, teacher,
+                             run.seed("context_bcq"), "cpu")
+
+
+def scores(run: Run, model: context_bcq.ContextBCQ, episodes: int) -> dict:
+    """Zero-shot returns on the validation and train tasks, and each split's ratio of sums against
+    the run's teacher and random records."""
+    config = run.config
+    tasks = sorted(config["train_tasks"])
+    result = run_episodes(tiMe.ZeroShotAgent(model, len(tasks), run.seed("evaluate")), config["env_id"],
+                          [{config["parameter"]: t} for t in tasks], episodes, run.seed("evaluate"))
+    records = report.load_results(run.path)
+
+    def reference(method: str, task: float) -> float:
+        return next(r["return_mean"] for r in records if r["method"] == method and np.isclose(r["task"], task))
+
+    out = {"returns": {f"{t:.6g}": float(r.mean()) for t, r in zip(tasks, result["returns"])}}
+    for split in ("validation", "train"):
+        chosen = [(t, r.mean()) for t, r in zip(tasks, result["returns"]) if split_of(t, config) == split]
+        gains = sum(ret - reference("random", t) for t, ret in chosen)
+        margin = sum(reference("teacher", t) - reference("random", t) for t, _ in chosen)
+        out[split] = float(gains / margin)
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run", type=Path)
+    parser.add_argument("--recipe", nargs=2, action="append", metavar=("NAME", "JSON"), required=True)
+    parser.add_argument("--out", type=Path, default=None, help="JSON lines file to append each result to")
+    args = parser.parse_args()
+    try:
+        run = Run.open(args.run, "cpu", lock=False)
+        run.require("evaluate")
+        if not run.config.get("validation_tasks"):
+            raise BadInput(f"{args.run} has no validation MDPs: make it with --validation-mdps K")
+    except BadInput as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
+    episodes = method_episodes("context_bcq", None, run.config)
+    for name, overrides in args.recipe:
+        start = time.perf_counter()
+        model = trained(run, json.loads(overrides))
+        train_s = time.perf_counter() - start
+        got = scores(run, model, episodes)
+        print(f"{name}: validation vs teachers {got['validation']:.3f}, train {got['train']:.3f} "
+              f"({train_s:.0f} s training, {episodes} episodes per task)")
+        if args.out:
+            with open(args.out, "a") as f:
+                f.write(json.dumps({"recipe": name, "overrides": json.loads(overrides), "run": str(args.run),
+                                    "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="minutes"),
+                                    "threads": torch.get_num_threads(), "train_s": round(train_s, 1), **got}) + "\n")
+
+
+if __name__ == "__main__":
+    main()
