@@ -23,7 +23,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from PIL import Image, ImageDraw, ImageFont  # noqa: E402
 
-from bmrl import context_bcq, evaluation  # noqa: E402
+from bmrl import context_bcq, evaluation, report  # noqa: E402
 from bmrl.agent import Agent, env_of, load_agent  # noqa: E402
 from bmrl.errors import BadInput  # noqa: E402
 from bmrl.run import MAX_EPISODES, Run  # noqa: E402
@@ -60,9 +60,10 @@ def compared_policy(run: Run, method: str, task: float, seed: int) -> tuple[Agen
     of the nearest train task, the oracle only on a test task; context_bcq acts as tiMe does."""
     if method not in COMPARABLE:
         raise BadInput(f"--compare: choose one of {', '.join(COMPARABLE)}, got {method!r}")
+    if method in report.BASELINES and method not in run.baselines:
+        raise BadInput(f"--compare {method}: this run has none (left out by --baselines, its teachers are not BCQ, "
+                       "or it predates it)")
     if method == "context_bcq":
-        if not (run.path / "baselines" / "context_bcq.safetensors").exists():
-            raise BadInput("--compare context_bcq: this run has none (its teachers are not BCQ, or it predates it)")
         model = run.model("context_bcq baseline", "baselines/context_bcq.safetensors", context_bcq.load_model)
         return Agent(model, seed, run.config["parameter"], None), method
     train = np.asarray(run.config["train_tasks"])
@@ -72,7 +73,7 @@ def compared_policy(run: Run, method: str, task: float, seed: int) -> tuple[Agen
                        f"({', '.join(f'{t:g}' for t in run.config['test_tasks'])}), not {task:g}")
     methods, _ = evaluation.evaluation_methods(run, [at], seed)
     if method not in methods:
-        raise BadInput(f"--compare {method}: this run has none (its teachers are not BCQ, or no oracle was trained)")
+        raise BadInput(f"--compare {method}: this run has none (no oracle was trained)")
     return Memoryless(methods[method][0]), f"teacher of {at:.4g}" if method == "teacher" else method
 
 

@@ -66,6 +66,7 @@ def test_a_run_trains_evaluates_and_reports_only_the_baselines_it_asks_for(tmp_p
     assert set(done["evaluate"]["parts_s"]) == {"tiMe", "teacher", "bcq_merged", "random"}
     config = json.loads((out / "config.json").read_text())
     assert "no comparison with batch_sac, context_bcq" in report.results_table(out, config).caption
+    assert_bad_input(invoke("play", out, "--task", "1.0", "--compare", "context_bcq"), "left out by --baselines")
     # a resume keeps the run's own baselines
     assert_bad_input(invoke("run", "--out", out, "--baselines", "all"), "baselines=['bcq_merged']")
     assert_bad_input(invoke("run", "point", "--baselines", "context_bcq", "--out", tmp_path / "p"), "need BCQ teachers")
