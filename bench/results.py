@@ -121,7 +121,8 @@ def family_section(family: str, runs: list[Run]) -> list[str]:
               f"(S = {', '.join(map(str, seeds))})"]
     lines += [f"- seed {run.config['seed']}: {', '.join(run.config['copied_from']['parts'])} copied from "
               f"{run.config['copied_from']['run']} (commit {run.config['copied_from']['commit']}; "
-              f"{run.config['copied_from']['why']}); their wall times are that run's"
+              f"{run.config['copied_from']['why']}): collect's and the oracle's wall times are that run's, and the "
+              "copied teachers' training is in no total"
               for run in runs if "copied_from" in run.config]
     lines += [f"- seed {run.config['seed']} has no {', '.join(f['missing'])}" for run, f in zip(runs, figures)
               if f["missing"]]
@@ -134,6 +135,8 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("runs", nargs="+", type=Path, help="finished run folders of the default preset")
     parser.add_argument("--out", type=Path, default=ROOT / "RESULTS.md")
+    parser.add_argument("--beside-other-jobs", action="store_true",
+                        help="the runs shared the machine with other jobs: their wall times are no measure of speed")
     args = parser.parse_args(argv)
     by_family: dict[str, list[Run]] = {}
     try:
@@ -163,6 +166,9 @@ def main(argv: list[str] | None = None) -> None:
              "one task's (R - R_random) / (R_oracle - R_random). updates and samples: each method's gradient "
              "updates and the transitions it saw (updates x minibatch); the merged baselines get at least the "
              "distillation's.", ""]
+    if args.beside_other_jobs:
+        lines += ["The runs shared the machine with other jobs (one torch thread each): their wall times say "
+                  "where the time goes, not how fast a run is.", ""]
     for family, runs in by_family.items():
         lines += family_section(family, runs)
     missing = [family for family in envs.FAMILIES if family not in by_family]

@@ -286,8 +286,8 @@ class Run:
             keys = ("family", "mdps", "preset", "seed", "precision", "family_spec", "groups", "validation_tasks",
                     "baselines")
             existing.setdefault("validation_tasks", [])  # a run made before validation MDPs existed
-            existing.setdefault("baselines", cls(out, existing).baselines)
-            if any(existing.get(key) != config.get(key) for key in keys):
+            # a run from before --baselines goes on with those it has (``Run.baselines``)
+            if any(existing.get(key, config[key] if key == "baselines" else None) != config.get(key) for key in keys):
                 held = ", ".join(f"{key}={existing.get(key)}" for key in keys if key in existing)
                 raise BadInput(f"--out {out} holds another run ({held}); choose another folder")
             run = cls(out, {**existing, "device": device})  # a resumed run uses this machine's device

@@ -73,6 +73,12 @@ def test_a_run_trains_evaluates_and_reports_only_the_baselines_it_asks_for(tmp_p
     assert_bad_input(invoke("run", "hopper", "--baselines", "bcq", "--out", tmp_path / "p"), "unknown 'bcq'")
     assert not (tmp_path / "p").exists()
 
+    # a run from before --baselines goes on with the baselines it made
+    del config["baselines"]
+    (out / "config.json").write_text(json.dumps(config))
+    assert invoke("run", "hopper", "--mdps", "5", "--preset", "smoke", "--no-oracle", "--out", out).exit_code == 0
+    assert Run.open(out, lock=False).baselines == ["bcq_merged"]
+
     # the references (teacher, oracle, random) on more episodes than the methods where the preset says so
     config["phases"]["evaluate"]["reference_episodes"] = 2
     (out / "config.json").write_text(json.dumps(config))
