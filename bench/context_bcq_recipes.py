@@ -3,10 +3,11 @@ trained, never on a test task.
 
 For each recipe (overrides of the teachers' BCQ settings that context_bcq trains with, and under
 "distill" of the distillation's settings it shares), from the run's own seed: context_bcq trained on
-the run's distilled MDPs as the extract phase trains it, then rolled out zero-shot on the validation
-and train tasks as ``bmrl evaluate`` rolls it out (same seed, same episodes). Each split's score is
-the ratio of sums against the run's own teacher and random records (eval/results.json), as the
-report scores it. A recipe whose overrides are empty is the run's own model, read, not trained again.
+the run's distilled MDPs as the extract phase trains it, then rolled out zero-shot as ``bmrl
+evaluate`` rolls it out (its tasks, seed and episodes), of which the validation and train tasks are
+scored: each split's ratio of sums against the run's own teacher and random records
+(eval/results.json), as the report scores it; the test and sweep tasks' returns are dropped unread.
+A recipe whose overrides are empty is the run's own model, read, not trained again.
 The run folder is read, never written.
 
 Run from the repo root, on an idle machine, on an evaluated run with validation MDPs:
@@ -32,7 +33,7 @@ import bcq  # noqa: E402
 import tiMe  # noqa: E402
 from bmrl import context_bcq, report  # noqa: E402
 from bmrl.errors import BadInput  # noqa: E402
-from bmrl.evaluation import method_episodes, run_episodes, split_of  # noqa: E402
+from bmrl.evaluation import evaluation_tasks, method_episodes, run_episodes, split_of  # noqa: E402
 from bmrl.run import Run  # noqa: E402
 
 
@@ -53,17 +54,21 @@ def scores(run: Run, model: context_bcq.ContextBCQ, episodes: int) -> dict:
     """Zero-shot returns on the validation and train tasks, and each split's ratio of sums against
     the run's teacher and random records."""
     config = run.config
-    tasks = sorted(config["train_tasks"])
+    tasks = evaluation_tasks(config)
     result = run_episodes(tiMe.ZeroShotAgent(model, len(tasks), run.seed("evaluate")), config["env_id"],
                           [{config["parameter"]: t} for t in tasks], episodes, run.seed("evaluate"))
     records = report.load_results(run.path)
 
     def reference(method: str, task: float) -> float:
-        return next(r["return_mean"] for r in records if r["method"] == method and np.isclose(r["task"], task))
+        found = [r["return_mean"] for r in records if r["method"] == method and np.isclose(r["task"], task)]
+        if not found:
+            raise BadInput(f"{run.path}/eval/results.json has no {method} record at {task:g}: evaluate the run again")
+        return found[0]
 
-    out = {"returns": {f"{t:.6g}": float(r.mean()) for t, r in zip(tasks, result["returns"])}}
+    scored = [(t, r) for t, r in zip(tasks, result["returns"]) if split_of(t, config) in ("validation", "train")]
+    out = {"returns": {f"{t:.6g}": float(r.mean()) for t, r in scored}}
     for split in ("validation", "train"):
-        chosen = [(t, r.mean()) for t, r in zip(tasks, result["returns"]) if split_of(t, config) == split]
+        chosen = [(t, r.mean()) for t, r in scored if split_of(t, config) == split]
         gains = sum(ret - reference("random", t) for t, ret in chosen)
         margin = sum(reference("teacher", t) - reference("random", t) for t, _ in chosen)
         out[split] = float(gains / margin)
@@ -81,20 +86,33 @@ def main() -> None:
         run.require("evaluate")
         if not run.config.get("validation_tasks"):
             raise BadInput(f"{args.run} has no validation MDPs: make it with --validation-mdps K")
+        if "context_bcq" not in run.baselines:
+            raise BadInput(f"{args.run} has no context_bcq (its teachers are not BCQ, or --baselines left it out)")
+        recipes = [(name, json.loads(overrides)) for name, overrides in args.recipe]
+        bad = [name for name, overrides in recipes if not isinstance(overrides, dict)]
+        if bad:
+            raise BadInput(f"--recipe {bad[0]}: its overrides must be a JSON object")
+    except json.JSONDecodeError as e:
+        print(f"error: a --recipe's overrides are not JSON ({e})", file=sys.stderr)
+        sys.exit(2)
     except BadInput as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
     episodes = method_episodes("context_bcq", None, run.config)
-    for name, overrides in args.recipe:
+    for name, overrides in recipes:
         start = time.perf_counter()
-        model = trained(run, json.loads(overrides))
-        train_s = time.perf_counter() - start
-        got = scores(run, model, episodes)
+        try:
+            model = trained(run, overrides)
+            train_s = time.perf_counter() - start
+            got = scores(run, model, episodes)
+        except (TypeError, BadInput) as e:  # an override no settings class takes; a record missing
+            print(f"error: --recipe {name}: {e}", file=sys.stderr)
+            sys.exit(2)
         print(f"{name}: validation vs teachers {got['validation']:.3f}, train {got['train']:.3f} "
               f"({train_s:.0f} s training, {episodes} episodes per task)")
         if args.out:
             with open(args.out, "a") as f:
-                f.write(json.dumps({"recipe": name, "overrides": json.loads(overrides), "run": str(args.run),
+                f.write(json.dumps({"recipe": name, "overrides": overrides, "run": str(args.run),
                                     "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="minutes"),
                                     "threads": torch.get_num_threads(), "train_s": round(train_s, 1), **got}) + "\n")
 

@@ -29,6 +29,7 @@ from bmrl.presets import at_equal_compute, phase_settings  # noqa: E402
 from bmrl.run import Run  # noqa: E402
 
 METHODS = ("tiMe", "context_bcq", "teacher", "batch_sac", "bcq_merged")
+SPLITS = ("train", "validation", "sweep")
 PHASE_ORDER = ("collect", "extract", "distill", "oracle", "evaluate", "diagnose")
 
 
@@ -46,7 +47,6 @@ def not_todays_defaults(run: Run) -> list[str]:
 def flatten(settings: dict, prefix: str = "") -> list[tuple[str, object]]:
     return [pair for key, value in settings.items() for pair in
             (flatten(value, f"{prefix}{key}.") if isinstance(value, dict) else [(f"{prefix}{key}", value)])]
-SPLITS = ("train", "validation", "sweep")
 
 
 def run_figures(run: Run) -> dict:
@@ -70,6 +70,7 @@ def run_figures(run: Run) -> dict:
     figures["baselines_min"] = {phase: sum(s for part, s in mark.get("parts_s", {}).items()
                                            if part in report.BASELINES) / 60 for phase, mark in done.items()}
     figures["missing"] = report.missing_comparisons(rows, run.config)
+    figures["baselines"] = run.baselines
     figures["machines"] = sorted({mark.get("machine", "?") for mark in done.values()})
     figures["finished"] = max(mark.get("finished", "") for mark in done.values())[:10]
     return figures
@@ -86,9 +87,9 @@ def wall_line(figures: list[dict]) -> str:
         parts.append(f"{phase} {np.mean(minutes):.1f}" + (f" (baselines {np.mean(extra):.1f})" if any(extra) else ""))
     total = np.mean([f["wall_min"] for f in figures])
     added = np.mean([sum(f["baselines_min"].values()) for f in figures])
+    names = sorted({name for f in figures for name in f["baselines"]})
     return (f"- wall time per run, minutes (mean over runs): {', '.join(parts)}; all phases {total:.1f}, of which "
-            f"the baselines batch_sac, bcq_merged and context_bcq {added:.1f} (trained in extract, rolled out in "
-            "evaluate)")
+            f"the baselines ({', '.join(names) or 'none'}) {added:.1f} (trained in extract, rolled out in evaluate)")
 
 
 def family_section(family: str, runs: list[Run]) -> list[str]:

@@ -19,8 +19,9 @@ def prepare(family: str, mdps: int, name: str, steps: int, updates: int, learnin
             distill_updates: int | None = None, groups: int = 1) -> Run:
     """A fresh runs/NAME of ``family``'s default preset at seed 0: ``steps`` env steps per MDP in
     collect (and the oracle), the first ``min(learning_starts, steps // 2)`` of them random, one
-    evaluation at the end; ``updates`` for the teachers and the merged baselines; ``distill_updates``
-    for tiMe where given."""
+    evaluation at the end; ``updates`` for the teachers and the merged baselines (at their
+    equal-compute minibatches); ``distill_updates`` for tiMe (and context_bcq, which has its budget)
+    where given."""
     out = ROOT / "runs" / name
     shutil.rmtree(out, ignore_errors=True)
     run = Run.prepare(family, mdps, "default", 0, "cpu", out, groups=groups)
@@ -29,6 +30,8 @@ def prepare(family: str, mdps: int, name: str, steps: int, updates: int, learnin
     teacher = phases["extract"]["teacher"]
     (teacher["bcq"] if teacher["kind"] == "bcq" else teacher)["updates"] = updates
     phases["extract"]["batch_sac"]["updates"] = updates
+    if "bcq_merged" in phases["extract"]:
+        phases["extract"]["bcq_merged"]["updates"] = updates
     if distill_updates is not None:
         phases["distill"]["updates"] = distill_updates
     run.write("config.json", run.config)

@@ -175,7 +175,7 @@ def random_policy(rng: np.random.Generator, max_action: float, act_dim: int) -> 
     return MemorylessPolicy(lambda o: rng.uniform(-max_action, max_action, (len(o), act_dim)))
 
 
-def evaluation_methods(run: Run, tasks: list[float], seed: int) -> tuple[dict, sac.SAC]:
+def evaluation_methods(run: Run, tasks: list[float], seed: int) -> tuple[dict, sac.SAC | None]:
     """Each method's policy and the tasks it is evaluated on (the teachers and the oracle only on
     the tasks they were trained on; tiMe and the run's baselines everywhere), and the Batch SAC
     baseline itself where the run has it, whose value estimates are recorded too."""

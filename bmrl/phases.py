@@ -231,7 +231,8 @@ def extract(run: Run, progress: Progress) -> dict:
                   lambda g, indices, shown, out: (shown, teacher, [batches[k] for k in indices], max_action,
                                                   group_seed(run, "teachers", g), config["device"], out),
                   "teachers/teachers.safetensors", agents.load_agent, agents.save_agent)
-    merged = {key: np.concatenate([batches[k][key] for k in run.distilled_rows]) for key in sac.BUFFER_KEYS}
+    if {"batch_sac", "bcq_merged"} & set(run.baselines):
+        merged = {key: np.concatenate([batches[k][key] for k in run.distilled_rows]) for key in sac.BUFFER_KEYS}
     if "batch_sac" in run.baselines:
         with timed(parts_s, "batch_sac"):
             merged_batch_sac(run, progress, merged, max_action)

@@ -163,7 +163,7 @@ def at_equal_compute(phases: dict, distilled_mdps: int) -> dict:
     """``phases`` with the merged baselines (Batch SAC, and merged BCQ where the teachers are BCQ)
     seeing at least the distillation's transitions, updates x minibatch, on ``distilled_mdps`` MDPs'
     data: as many updates as the distillation, or more, and a minibatch as large as it takes. Their
-    widths are the teachers' in every preset (tests/test_report.py checks that)."""
+    widths are the teachers' at the smoke and default presets (tests/test_baselines.py checks that)."""
     distill = phases["distill"]
     samples = distill["updates"] * distill["batch_per_task"] * distilled_mdps
 

@@ -222,7 +222,7 @@ def results_table(run: Path, config: dict) -> Table:
                              "would earn" if any(r.get("interpolated") for r in rows) else "")
                           + (f"; tiMe's {left_out}" if left_out else "; no task left out of a mean")
                           + (f"; no comparison with {', '.join(missing)}: the run has none"
-                             if (missing := missing_comparisons(rows, config)) else "")
+                             if rows and (missing := missing_comparisons(rows, config)) else "")
                           + "; sp: a test task's distance to the nearest train task, in train-task spacings; "
                           "updates and samples: each trained method's gradient updates and the transitions they saw")
     table.add_column("method")

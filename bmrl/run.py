@@ -80,6 +80,11 @@ def read_config(path: Path) -> dict:
                        f"{RUN_FORMAT}: use the bmrl that wrote it, or start the run again in a new folder")
     if "phases" in config:
         check_phase_settings(path, config["phases"])
+        if "baselines" in config:
+            usable = usable_baselines(config["phases"]["extract"]["teacher"]["kind"])
+            if not isinstance(config["baselines"], list) or not set(config["baselines"]) <= set(usable):
+                raise BadInput(f"{path}/config.json: baselines must be a list of some of {', '.join(usable)}, "
+                               f"got {config['baselines']!r}")
     return config
 
 
@@ -286,9 +291,10 @@ class Run:
             keys = ("family", "mdps", "preset", "seed", "precision", "family_spec", "groups", "validation_tasks",
                     "baselines")
             existing.setdefault("validation_tasks", [])  # a run made before validation MDPs existed
-            # a run from before --baselines goes on with those it has (``Run.baselines``)
-            if any(existing.get(key, config[key] if key == "baselines" else None) != config.get(key) for key in keys):
-                held = ", ".join(f"{key}={existing.get(key)}" for key in keys if key in existing)
+            # a run from before --baselines has those it made (``Run.baselines``): compared, not written
+            compared = {**existing, "baselines": cls(out, existing).baselines}
+            if any(compared.get(key) != config.get(key) for key in keys):
+                held = ", ".join(f"{key}={compared.get(key)}" for key in keys if key in compared)
                 raise BadInput(f"--out {out} holds another run ({held}); choose another folder")
             run = cls(out, {**existing, "device": device})  # a resumed run uses this machine's device
             run.lock()
@@ -669,9 +675,10 @@ def start(family: str | None, env_id: str | None, task_kwarg: str | None, tasks:
             kind = run.config["phases"]["extract"]["teacher"]["kind"]
             asked = {**asked, "baselines": parse_baselines(baselines, kind)}
         # a resume goes on with the run's own settings: one asked for on top would be ignored
-        differ = {key: value for key, value in (asked or {}).items() if run.config.get(key) != value}
+        differ = {key: value for key, value in (asked or {}).items()
+                  if (run.baselines if key == "baselines" else run.config.get(key)) != value}
         if differ:
-            held = ", ".join(f"{key}={run.config.get(key)}" for key in differ)
+            held = ", ".join(f"{key}={run.baselines if key == 'baselines' else run.config.get(key)}" for key in differ)
             raise BadInput(f"--out {out} holds a run with {held}; leave out "
                            f"{' '.join(f'--{key}' for key in differ)} to resume it, or choose another folder")
         return run

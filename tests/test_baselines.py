@@ -76,8 +76,10 @@ def test_a_run_trains_evaluates_and_reports_only_the_baselines_it_asks_for(tmp_p
     # a run from before --baselines goes on with the baselines it made
     del config["baselines"]
     (out / "config.json").write_text(json.dumps(config))
-    assert invoke("run", "hopper", "--mdps", "5", "--preset", "smoke", "--no-oracle", "--out", out).exit_code == 0
+    assert invoke("run", "--no-oracle", "--out", out).exit_code == 0
     assert Run.open(out, lock=False).baselines == ["bcq_merged"]
+    held = "baselines=['bcq_merged']"  # what it made, against the command line's all
+    assert_bad_input(invoke("run", "hopper", "--mdps", "5", "--preset", "smoke", "--out", out), held)
 
     # the references (teacher, oracle, random) on more episodes than the methods where the preset says so
     config["phases"]["evaluate"]["reference_episodes"] = 2
@@ -92,6 +94,9 @@ def test_a_run_trains_evaluates_and_reports_only_the_baselines_it_asks_for(tmp_p
     config["phases"]["evaluate"]["reference_episodes"] = 0
     (out / "config.json").write_text(json.dumps(config))
     assert_bad_input(invoke("evaluate", out), "phases.evaluate.reference_episodes must be in [1, ")
+    config["phases"]["evaluate"]["reference_episodes"], config["baselines"] = 2, "bcq_merged"  # not a list
+    (out / "config.json").write_text(json.dumps(config))
+    assert_bad_input(invoke("evaluate", out), "baselines must be a list of some of batch_sac, bcq_merged")
 
 
 def test_no_baselines_leaves_tiMe_its_teachers_and_the_references(tmp_path):

@@ -12,7 +12,7 @@ import envs
 import tiMe
 from bmrl import diagnostics, phases
 from bmrl.errors import BadInput
-from bmrl.evaluation import evaluate_tasks, sweep_tasks
+from bmrl.evaluation import evaluate_tasks, method_episodes, sweep_tasks
 from bmrl.presets import SEED_OFFSETS
 from bmrl.progress import PrintProgress
 from bmrl.run import RUN_FORMAT, Run, recent
@@ -28,11 +28,12 @@ def smoke_run(tmp_path_factory):
 
 def test_run_point_smoke_writes_every_output(smoke_run):
     records = json.loads((smoke_run / "eval" / "results.json").read_text())
+    config = json.loads((smoke_run / "config.json").read_text())
     methods = {r["method"] for r in records}
     assert methods == {"tiMe", "teacher", "oracle", "batch_sac", "random"}  # the toy has no BCQ
     for record in records:
         assert set(record) >= {"method", "task", "split", "episodes", "return_mean", "return_std", "returns"}
-        assert len(record["returns"]) == record["episodes"]
+        assert len(record["returns"]) == record["episodes"] == method_episodes(record["method"], None, config)
         assert np.isclose(record["return_mean"], np.mean(record["returns"]))
     # train tasks (the toy's test tasks too) and the unseen midpoints between them
     assert sorted({r["task"] for r in records if r["method"] == "tiMe"}) == pytest.approx(
