@@ -13,10 +13,11 @@ import bcq
 import sac
 import tiMe
 from bmrl import context_bcq, report
+from bmrl.config import MAX_EPISODES
 from bmrl.errors import BadInput, checked
 from bmrl.families import MAX_TASKS, family_of
 from bmrl.progress import Progress
-from bmrl.run import MAX_EPISODES, Run, acting, phase, timed
+from bmrl.run import Run, acting, phase, timed
 
 NO_ENV = ("{phase}: the data came with no env to roll out in, so nothing to do; what can be measured offline, "
           "what the distillation kept of its teachers on held-out transitions and the embedding probe, is in "
@@ -222,6 +223,7 @@ def evaluate_tasks(run: Run, progress: Progress, tasks: list[float] | None = Non
     tasks = evaluation_tasks(config, tasks)
     if episodes is not None:
         checked_episodes(episodes, config)
+    parts_s = {} if parts_s is None else parts_s
     seed = run.seed("evaluate")
     methods, batch_sac_agent = evaluation_methods(run, tasks, seed)
     # the files this merges into, read before anything is rolled out: a damaged one stops it here
@@ -239,7 +241,7 @@ def evaluate_tasks(run: Run, progress: Progress, tasks: list[float] | None = Non
             progress.advance(bar)
             continue
         env_kwargs = [{config["parameter"]: t} for t in method_tasks]
-        with timed(parts_s if parts_s is not None else {}, method):
+        with timed(parts_s, method):
             result = run_episodes(policy, config["env_id"], env_kwargs, method_episodes(method, episodes, config), seed)
         for i, task in enumerate(method_tasks):
             returns = result["returns"][i]

@@ -25,8 +25,9 @@ from PIL import Image, ImageDraw, ImageFont  # noqa: E402
 
 from bmrl import context_bcq, evaluation, report  # noqa: E402
 from bmrl.agent import Agent, env_of, load_agent  # noqa: E402
+from bmrl.config import MAX_EPISODES  # noqa: E402
 from bmrl.errors import BadInput  # noqa: E402
-from bmrl.run import MAX_EPISODES, Run  # noqa: E402
+from bmrl.run import Run  # noqa: E402
 
 WIDTH, HEIGHT, CAPTION = 320, 240, 32  # pixels: frame and caption band, multiples of 16 for MP4
 MAX_FPS = 50  # GIF frames last at least 20 ms in most viewers

@@ -7,9 +7,9 @@ import pytest
 from helpers import assert_bad_input, invoke
 
 import sac
+from bmrl.config import PHASE_NAMES
 from bmrl.families import env_family, quarter_points
 from bmrl.presets import PRESETS
-from bmrl.run import PHASE_NAMES
 
 DRIFT = ("--env-id", "user_env:Drift-v0", "--task-kwarg", "drift")
 

@@ -11,11 +11,12 @@ import bcq
 import envs
 import tiMe
 from bmrl import diagnostics, phases
+from bmrl.config import RUN_FORMAT
 from bmrl.errors import BadInput
 from bmrl.evaluation import evaluate_tasks, method_episodes, sweep_tasks
 from bmrl.presets import SEED_OFFSETS
 from bmrl.progress import PrintProgress
-from bmrl.run import RUN_FORMAT, Run, recent
+from bmrl.run import Run, recent
 
 
 @pytest.fixture(scope="module")

@@ -7,8 +7,8 @@ import pytest
 from helpers import invoke
 
 from bmrl import diagnostics, plots, report
+from bmrl.config import RUN_FORMAT
 from bmrl.presets import phase_settings
-from bmrl.run import RUN_FORMAT
 
 TRAIN, TEST = [0.0, 1.0, 2.0], [0.5, 1.5]
 

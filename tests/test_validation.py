@@ -10,9 +10,9 @@ from helpers import assert_bad_input, invoke
 import sac
 import tiMe
 from bmrl import phases, report
+from bmrl.config import validation_tasks
 from bmrl.errors import BadInput
 from bmrl.run import recent as run_recent
-from bmrl.run import validation_tasks
 
 
 def test_validation_tasks_are_evenly_spaced_and_never_the_ends():
