@@ -8,10 +8,12 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import typer
+from rich import box
 from rich.console import Console
 from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.progress import Progress as RichBars
+from rich.table import Table as RichTable
 
 import envs
 from bmrl import data, plots, report
@@ -83,6 +85,16 @@ def progress_display():
         yield Interruptible(RichProgress(bars))
 
 
+def drawn(table: report.Table) -> RichTable:
+    """One of report's tables as a Rich table; its text is shown as written, never read as markup."""
+    out = RichTable(title=escape(table.title), caption=escape(table.caption) or None, box=box.SIMPLE_HEAD)
+    for column in table.columns:
+        out.add_column(escape(column.header), justify=column.justify)
+    for cells, bold in zip(table.rows, table.bold):
+        out.add_row(*map(escape, cells), style="bold" if bold else None)
+    return out
+
+
 def print_tables(run: Run, results: bool = True) -> None:
     """The results table (none with no env), what the distillation kept and the diagnosis, where there."""
     tables = [checked(make, run.path) for make in (report.fidelity_table, report.diagnosis_table, report.visits_table)]
@@ -90,7 +102,7 @@ def print_tables(run: Run, results: bool = True) -> None:
         tables.insert(0, checked(report.results_table, run.path, run.config))
     for table in tables:  # built first: a damaged record stops the report before it prints half
         if table is not None:
-            console.print(table)
+            console.print(drawn(table))
 
 
 # --------------------------------------------------------------------------- options, declared once
@@ -131,7 +143,7 @@ def given(ctx: typer.Context, *names: str) -> dict:
 @app.command()
 def families() -> None:
     """List the task families: env id, task parameter, interval, default N, test tasks."""
-    console.print(report.families_table(envs.FAMILIES.values()))
+    console.print(drawn(report.families_table(envs.FAMILIES.values())))
 
 
 def pipeline(ctx: typer.Context, phases, asked: dict | None = None) -> Run:
@@ -220,7 +232,7 @@ def report_command(runs: list[Path] = typer.Argument(..., help="run folder(s); s
         for folder in folders:
             print_tables(folder)
         if len(runs) > 1:
-            console.print(checked(report.seed_table, runs, folders[0].config))
+            console.print(drawn(checked(report.seed_table, runs, folders[0].config)))
     for path in paths:
         console.print(f"wrote {path}")
 

@@ -1,24 +1,50 @@
 """The scores and tables of a run, from its files alone; imports nothing from the project.
 
 Reads ``eval/results.json``, ``eval/*.npz``, ``eval/diagnosis.json`` and ``model/fidelity.json``;
-the tables are Rich tables for ``cli.py`` to print, the figures are ``plots.py``'s. Nothing here
-trains or acts. A damaged file raises ValueError.
+the tables are plain data (``Table``) for ``cli.py`` to draw with Rich, the figures are ``plots.py``'s.
+Nothing here trains or acts. A damaged file raises ValueError.
 """
 
 from __future__ import annotations
 
 import json
 import zipfile
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from rich import box
-from rich.table import Table
 
 METHOD_ORDER = ["tiMe", "teacher", "oracle", "batch_sac", "bcq_merged", "context_bcq", "random"]
 # The comparisons a run may train beside tiMe (``--baselines``); the last two need BCQ teachers.
 BASELINES = ("batch_sac", "bcq_merged", "context_bcq")
+
+
+@dataclass
+class Column:
+    header: str
+    justify: str = "left"
+
+
+@dataclass
+class Table:
+    """A table as data: column heads, rows of cells (a bold one is a total), a caption. ``cli.py``
+    draws it with Rich; a script or a notebook reads ``rows`` or ``cells(header)``."""
+    title: str
+    caption: str = ""
+    columns: list[Column] = field(default_factory=list)
+    rows: list[list[str]] = field(default_factory=list)
+    bold: list[bool] = field(default_factory=list)
+
+    def add_column(self, header: str, justify: str = "left") -> None:
+        self.columns.append(Column(header, justify))
+
+    def add_row(self, *cells: str, bold: bool = False) -> None:
+        self.rows.append(list(cells))
+        self.bold.append(bold)
+
+    def cells(self, header: str) -> list[str]:
+        at = [column.header for column in self.columns].index(header)
+        return [row[at] for row in self.rows]
 
 
 def usable_baselines(teacher_kind: str) -> list[str]:
@@ -34,7 +60,7 @@ def missing_comparisons(rows: list[dict], config: dict) -> list[str]:
 
 def families_table(families) -> Table:
     """The task families (``envs.Family``): env id, task parameter, interval, default N, test tasks."""
-    table = Table(title="bmrl task families", box=box.SIMPLE_HEAD)
+    table = Table(title="bmrl task families")
     for column in ("family", "env id", "parameter", "interval", "train N", "steps", "test tasks"):
         table.add_column(column)
     for fam in families:
@@ -215,7 +241,7 @@ def results_table(run: Path, config: dict) -> Table:
     splits = held_out_splits(rows)
     left_out = left_out_note({"test": split_score(tiMe_rows, "test", "reference", config["test_tasks"]),
                               **{split: split_score(tiMe_rows, split) for split in splits}})
-    table = Table(title=f"zero-shot returns: {run.name}", box=box.SIMPLE_HEAD,
+    table = Table(title=f"zero-shot returns: {run.name}",
                   caption=f"return (normalized); {NORMALIZED}; reference: "
                           f"{' or '.join(sorted(references)) or 'none yet'}"
                           + ("; teacher on a test task: interpolated, what a distillation that kept everything "
@@ -302,8 +328,8 @@ def seed_table(runs: list[Path], config: dict) -> Table:
     tasks = config["test_tasks"]
     scores = seed_scores(runs, tasks)
     table = Table(title=f"normalized zero-shot score over {len(runs)} runs ({config['family']})",
-                  box=box.SIMPLE_HEAD, caption=f"mean ± sample std (n runs) over runs; a split: its ratio of sums "
-                                               f"in each run; {NORMALIZED}")
+                  caption=f"mean ± sample std (n runs) over runs; a split: its ratio of sums in each run; "
+                          f"{NORMALIZED}")
     table.add_column("method")
     for task in tasks:
         table.add_column(f"test {task:.4g}", justify="right")
@@ -451,7 +477,7 @@ def fidelity_table(run: Path) -> Table | None:
                     + ("" if pc1["monotone"] else f", {pc1['against_trend']} of {len(pc1['tasks']) - 1} steps "
                        "between neighbouring tasks against its trend")
                     + f" (rank correlation {pc1['rank_correlation']:+.2f})")
-    table = Table(title=f"what tiMe kept of its teachers: {run.name}", box=box.SIMPLE_HEAD, caption=caption)
+    table = Table(title=f"what tiMe kept of its teachers: {run.name}", caption=caption)
     table.add_column("train task", justify="right")
     for _, title, _ in columns:
         table.add_column(title, justify="right")
@@ -460,7 +486,7 @@ def fidelity_table(run: Path) -> Table | None:
         rows = rows[:: max(1, len(rows) // 6)]
     for row in rows:
         table.add_row(f"{row['task']:.4g}", *(fmt.format(row[key]) for key, _, fmt in columns))
-    table.add_row("mean", *(fmt.format(fidelity["mean"][key]) for key, _, fmt in columns), style="bold")
+    table.add_row("mean", *(fmt.format(fidelity["mean"][key]) for key, _, fmt in columns), bold=True)
     return table
 
 
@@ -487,7 +513,7 @@ def diagnosis_table(run: Path) -> Table | None:
     random, margin = by_policy["random"], by_policy["teacher"] - by_policy["random"]
     kept = margin >= TEACHER_FLOOR * np.median(margin)
     left_out = [f"{task:.4g}" for task, keep in zip(diagnosis["tasks"], kept) if not keep]
-    table = Table(title=f"diagnosis on the {len(diagnosis['tasks'])} train tasks: {run.name}", box=box.SIMPLE_HEAD,
+    table = Table(title=f"diagnosis on the {len(diagnosis['tasks'])} train tasks: {run.name}",
                   caption="vs teacher: Σ(R - R_random) / Σ(R_teacher - R_random) over the tasks / the mean of the "
                           "per-task ratios"
                           + (f" ({len(left_out)} task(s) left out of the mean, {', '.join(left_out)}: teachers within "
@@ -523,7 +549,7 @@ def visits_table(run: Path) -> Table | None:
     diagnosis = load_json(run, "eval/diagnosis.json")
     if diagnosis is None or not diagnosis.get("fidelity_at_visits"):
         return None
-    table = Table(title=f"what tiMe kept of its teachers where the policies go: {run.name}", box=box.SIMPLE_HEAD,
+    table = Table(title=f"what tiMe kept of its teachers where the policies go: {run.name}",
                   caption="the states of each policy's first episode on every train task (tiMe as tested), "
                           "against the held-out transitions; distance to data: to the nearest train state of "
                           "the MDP, in the data's standard deviations per dimension")

@@ -100,11 +100,12 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, point_run):
 
 def test_imports_run_one_way():
     """cli -> bmrl -> tiMe -> bcq, sac: the top level holds the user's five files and bmrl/ nothing
-    they import; inside bmrl, the report and the cluster engine know nothing of the rest."""
+    they import; inside bmrl, the report and the cluster engine know nothing of the rest, and no
+    module draws (Typer and Rich are cli.py's)."""
     assert {path.stem for path in ROOT.glob("*.py")} == {"envs", "sac", "bcq", "tiMe", "cli"}
     package = {f"bmrl.{path.stem}" for path in (ROOT / "bmrl").glob("*.py")} - {"bmrl.__init__"}
 
-    def imported(path):
+    def imported(path, of_project=True):
         names = set()
         for node in ast.walk(ast.parse(path.read_text())):
             if isinstance(node, ast.Import):
@@ -113,8 +114,8 @@ def test_imports_run_one_way():
                 names |= {f"bmrl.{alias.name}" for alias in node.names}
             elif isinstance(node, ast.ImportFrom) and node.module:
                 names.add(node.module)
-        return {name.split(".")[0] if not name.startswith("bmrl.") else name for name in names} & (
-            {"envs", "sac", "bcq", "tiMe", "cli", "bmrl"} | package)
+        tops = {name.split(".")[0] if not name.startswith("bmrl.") else name for name in names}
+        return tops & ({"envs", "sac", "bcq", "tiMe", "cli", "bmrl"} | package) if of_project else tops
 
     algorithms = {"envs", "sac", "bcq", "tiMe"}
     allowed = {"envs": set(), "sac": set(), "bcq": set(), "tiMe": {"bcq", "sac"}, "cli": {"envs"} | package}
@@ -123,6 +124,8 @@ def test_imports_run_one_way():
     for module in package:
         assert imported(ROOT / "bmrl" / f"{module[5:]}.py") <= algorithms | package, module
     assert imported(ROOT / "bmrl" / "report.py") == set()
+    for path in (ROOT / "bmrl").glob("*.py"):
+        assert not imported(path, of_project=False) & {"rich", "typer"}, path.name
     assert imported(ROOT / "bmrl" / "cluster.py") == set()
     for script in (ROOT / "bench").glob("*.py"):
         assert "cli" not in imported(script), script.name

@@ -178,8 +178,8 @@ def test_visits_table_gives_a_row_per_source_of_states_with_every_measure(tmp_pa
     (run / "eval" / "diagnosis.json").write_text(json.dumps(diagnosis))
     table = report.visits_table(run)
     titles = [column.header for column in table.columns]
-    assert {"|G_S - G_j|²", "G_S spread over z", "G_j spread over z"} <= set(titles) and table.row_count == 2
-    assert list(table.columns[titles.index("distance to data (stds)")].cells) == ["0.30", "0.30"]
+    assert {"|G_S - G_j|²", "G_S spread over z", "G_j spread over z"} <= set(titles) and len(table.rows) == 2
+    assert table.cells("distance to data (stds)") == ["0.30", "0.30"]
 
 
 def test_embedding_pc1_is_monotone_only_where_the_embedding_follows_the_task(tmp_path):
