@@ -288,13 +288,13 @@ def import_command(
     env_id: str = typer.Option(None, "--env-id", help="the env to evaluate in, instead of the datasets' own"),
     task_kwarg: str = typer.Option(None, "--task-kwarg", help="the env spec's keyword the MDPs differ in"),
     no_env: bool = typer.Option(False, "--no-env", help="no env to roll out in: train and measure offline"),
-    groups: int = GROUPS,
+    groups: int = GROUPS, baselines: str = BASELINES,
 ) -> None:
     """Phase 0 from existing data: a run folder whose batches are imported, not collected."""
     with one_line_errors():
         with progress_display() as progress:
             folder = data.import_run(sources, out, preset, seed, device, precision, root, progress, env_id,
-                                     task_kwarg, no_env, groups)
+                                     task_kwarg, no_env, groups, baselines)
         console.print(escape(folder.summary()), highlight=False)
     tasks = ", ".join(f"{t:.4g}" for t in folder.config["train_tasks"])
     console.print(f"imported {len(folder.config['train_tasks'])} MDPs of {folder.config['family']} (tasks {tasks}); "

@@ -298,10 +298,11 @@ def check(mdps: list[Mdp]) -> tuple[str | envs.Family, dict]:
 
 def import_run(sources: list[str], out: Path, preset: str, seed: int, device: str, precision: str,
                root: Path | None, progress: Progress, env_id: str | None = None,
-               task_kwarg: str | None = None, no_env: bool = False, groups: int = 1) -> Run:
+               task_kwarg: str | None = None, no_env: bool = False, groups: int = 1, baselines: str = "all") -> Run:
     """A new run folder at ``out`` whose collect phase is the imported data: each source is a folder with
     a tasks.json (bmrl buffer files, any number of MDPs) or a Minari dataset (one MDP). ``env_id``,
-    ``task_kwarg`` and ``no_env`` say what Minari datasets of an env that is no bmrl family's are."""
+    ``task_kwarg`` and ``no_env`` say what Minari datasets of an env that is no bmrl family's are;
+    ``baselines`` which comparisons extract trains beside the teachers (``Run.prepare``)."""
     start = time.perf_counter()
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise BadInput(f"--out {out} already holds files; import into a new folder")
@@ -323,9 +324,9 @@ def import_run(sources: list[str], out: Path, preset: str, seed: int, device: st
     family, extra = check(mdps)
     # Nothing is written before here: a refused import leaves --out as it was.
     run = Run.prepare(family, len(mdps), preset, seed, device, out, precision,
-                               train_tasks=[m.task for m in mdps], extra={**extra, "imported": {
-                                   "sources": provenance, "time": datetime.now().isoformat(timespec="seconds")}},
-                               groups=groups)
+                      train_tasks=[m.task for m in mdps], groups=groups, baselines=baselines,
+                      extra={**extra, "imported": {"sources": provenance,
+                                                   "time": datetime.now().isoformat(timespec="seconds")}})
     bar = progress.bar("import: buffers", len(mdps))
     for k, m in enumerate(mdps):
         sac.save_batch(run.folder("buffers") / f"task_{k:02d}.npz", m.batch)

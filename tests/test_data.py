@@ -247,7 +247,12 @@ def test_refused_buffer_folders(walks, tmp_path):
     # the options as in `bmrl run`, checked before anything is written
     good = write_buffer_folder(tmp_path / "good", walks, TASKS)
     assert_bad_input(invoke("import", good, "--out", tmp_path / "run", "--preset", "huge"), "unknown preset")
+    assert_bad_input(invoke("import", good, "--out", tmp_path / "run", "--baselines", "context_bcq"),
+                     "context_bcq")  # the toy's teachers are Batch SAC
     assert not (tmp_path / "run").exists()
+    # which baselines the imported run trains is kept as `bmrl run` keeps it
+    assert invoke("import", good, "--out", tmp_path / "lean", "--baselines", "none").exit_code == 0
+    assert json.loads((tmp_path / "lean" / "config.json").read_text())["baselines"] == []
     # a folder that already holds files is left alone
     (tmp_path / "full").mkdir()
     (tmp_path / "full" / "notes.txt").write_text("mine")
