@@ -1,6 +1,7 @@
 """The core-maths tests (tests/test_core_maths.py, the scores of tests/test_report.py, the budgets
-and baselines of tests/test_baselines.py) against a deliberately broken version of the code each checks:
-the line is replaced, the test run, the file restored. Every line printed should say FAILS.
+and baselines of tests/test_baselines.py, a resumed phase's wall time in tests/test_faults.py)
+against a deliberately broken version of the code each checks: the line is replaced, the test run,
+the file restored. Every line printed should say FAILS.
 
     python bench/broken_versions.py
 """
@@ -39,9 +40,13 @@ BROKEN = [  # (file, the right line, a broken one, the test that must catch it)
     ("bmrl/phases.py", 'if "batch_sac" in run.baselines:', "if True:", "only_the_baselines"),  # --baselines ignored
     ("bmrl/evaluation.py", 'return settings.get("reference_episodes", settings["episodes"]) if method in REFERENCES',
      'return settings["episodes"] if method in REFERENCES', "only_the_baselines"),  # references on fewer episodes
+    ("bmrl/run.py", "run.mark_done(name, time.perf_counter() - start + run.earlier_s - earlier_s,",
+     "run.mark_done(name, time.perf_counter() - start,", "wall_time"),  # the last attempt's time only
+    ("bmrl/phases.py", 'run.earlier_s += float(mark.get("spent_s", 0.0))', "pass", "wall_time"),  # done groups: 0 s
 ]
 TEST_FILES = {"differ_by_task": "tests/test_report.py", "no_better_than_random": "tests/test_report.py",
-              "teachers_widths": "tests/test_baselines.py", "only_the_baselines": "tests/test_baselines.py"}
+              "teachers_widths": "tests/test_baselines.py", "only_the_baselines": "tests/test_baselines.py",
+              "wall_time": "tests/test_faults.py"}
 for name, right, wrong, test in BROKEN:
     path = ROOT / name
     source = path.read_text()

@@ -241,7 +241,7 @@ def evaluate_tasks(run: Run, progress: Progress, tasks: list[float] | None = Non
             progress.advance(bar)
             continue
         env_kwargs = [{config["parameter"]: t} for t in method_tasks]
-        with timed(parts_s, method):
+        with timed(run, parts_s, method):
             result = run_episodes(policy, config["env_id"], env_kwargs, method_episodes(method, episodes, config), seed)
         for i, task in enumerate(method_tasks):
             returns = result["returns"][i]

@@ -5,6 +5,7 @@ baselines), distill (tiMe) and the oracle; evaluate and diagnose come from ``eva
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from datetime import datetime
 from pathlib import Path
@@ -16,6 +17,7 @@ import sac
 import tiMe
 from bmrl import cluster, context_bcq
 from bmrl.batched import merge_agents, select_agents
+from bmrl.config import read_json
 from bmrl.diagnostics import diagnose, fidelity, split_holdout
 from bmrl.errors import BadInput, checked
 from bmrl.evaluation import NO_ENV, MemorylessPolicy, checked_episodes, evaluate, evaluate_tasks, run_episodes
@@ -83,17 +85,24 @@ def run_groups(run: Run, progress: Progress, jobs: list[cluster.Job]) -> None:
     """Run the jobs that have no mark yet on the run's engine, writing each one's files as it ends."""
     todo = []
     for job in jobs:
-        if (run.path / "groups" / f"{job.key}.json").exists():
-            progress.note(f"{job.name}: already done")
-        else:
+        mark = read_json(run.path / "groups" / f"{job.key}.json", "it marks a finished group of MDPs",
+                         "delete it to redo that group")
+        if mark is None:
             todo.append(job)
+        else:
+            progress.note(f"{job.name}: already done")
+            run.earlier_s += float(mark.get("spent_s", 0.0))  # a mark from before it was kept: unknown
+    since = [time.monotonic(), run.earlier_s]  # the last group's end, and what was resumed by then
 
     def on_done(job: cluster.Job, files: dict[str, bytes]) -> None:
         for name, data in files.items():  # an OSError here is the phase's one line (``phase``)
             run.folder(str(Path(name).parent))
             sac.write_atomic(run.path / name, data)
+        # the group's share of the phase's wall time, with what its checkpoint held from before
+        spent_s = time.monotonic() - since[0] + run.earlier_s - since[1]
+        since[:] = [time.monotonic(), run.earlier_s]
         run.folder("groups")
-        run.write(f"groups/{job.key}.json", {"files": sorted(files),
+        run.write(f"groups/{job.key}.json", {"files": sorted(files), "spent_s": round(spent_s, 2),
                                              "finished": datetime.now().isoformat(timespec="seconds")})
 
     try:
@@ -226,7 +235,7 @@ def extract(run: Run, progress: Progress) -> dict:
     updates = teacher["bcq"]["updates"] if teacher["kind"] == "bcq" else teacher["updates"]
     agents = bcq if teacher["kind"] == "bcq" else sac
     parts_s: dict[str, float] = {}
-    with timed(parts_s, "teachers"):
+    with timed(run, parts_s, "teachers"):
         in_groups(run, progress, "extract-teachers", description, len(batches), updates, teachers_work,
                   lambda g, indices, shown, out: (shown, teacher, [batches[k] for k in indices], max_action,
                                                   group_seed(run, "teachers", g), config["device"], out),
@@ -234,19 +243,19 @@ def extract(run: Run, progress: Progress) -> dict:
     if {"batch_sac", "bcq_merged"} & set(run.baselines):
         merged = {key: np.concatenate([batches[k][key] for k in run.distilled_rows]) for key in sac.BUFFER_KEYS}
     if "batch_sac" in run.baselines:
-        with timed(parts_s, "batch_sac"):
+        with timed(run, parts_s, "batch_sac"):
             merged_batch_sac(run, progress, merged, max_action)
     if "bcq_merged" in run.baselines:
         # The second context-free baseline: one BCQ with the teachers' settings, on all batches merged,
         # at the distillation's compute (a run from before equal compute: at a teacher's).
         cfg = settings.get("bcq_merged", teacher["bcq"])
-        with timed(parts_s, "bcq_merged"):
+        with timed(run, parts_s, "bcq_merged"):
             checkpoints = Checkpoints(run, progress, "extract-bcq_merged", cfg["updates"])
             merged_bcq = train_bcq(progress, "extract: BCQ (merged)", [merged], cfg, max_action,
                                    run.seed("bcq_merged"), config["device"], checkpoints, checkpoints.resume())
             save("merged BCQ baseline", merged_bcq, bcq.save_agent, run.folder("baselines") / "bcq_merged.safetensors")
     if "context_bcq" in run.baselines:
-        with timed(parts_s, "context_bcq"):
+        with timed(run, parts_s, "context_bcq"):
             train_context_bcq(run, progress, [batches[k] for k in run.distilled_rows], max_action)
     return {"parts_s": parts_s}
 

@@ -114,6 +114,9 @@ class Run:
         self.path, self.config = path, config
         self.checkpoint_every_s = CHECKPOINT_EVERY_S
         self.engine, self.ray = "serial", cluster.RayOptions()  # where the groups run: never changes a result
+        # What earlier attempts spent on the trainings this process goes on with (their checkpoints and
+        # group marks), so that a resumed phase's wall time is not only its last attempt's.
+        self.earlier_s = 0.0
 
     @classmethod
     def prepare(cls, family: str | envs.Family, mdps: int | None, preset: str, seed: int, device: str,
@@ -436,9 +439,11 @@ class Checkpoints:
     def __init__(self, run: Run, progress: Progress, name: str, total: int, extra: dict[str, list] | None = None):
         self.run, self.progress, self.name, self.total, self.extra = run, progress, name, total, extra or {}
         self.file = f"checkpoints/{name}.safetensors"
-        self.last = time.monotonic()
+        self.last = self.started = time.monotonic()
+        self.earlier_s = 0.0  # this training's time in the attempts before this one
 
     def resume(self) -> sac.TrainingState | None:
+        self.started = time.monotonic()
         path = self.run.path / self.file
         if not path.exists():
             return None
@@ -448,9 +453,11 @@ class Checkpoints:
             tensors = load_file(str(path))
             for key, rows in info.pop("extra").items():
                 self.extra[key][:] = rows
+            self.earlier_s = float(info.pop("spent_s", 0.0))  # a checkpoint from before it was kept: unknown
         except Exception as e:  # safetensors, json and a wrong layout each raise their own kinds
             raise BadInput(f"{path} is damaged ({str(e).splitlines()[0]}); delete it to redo that training "
                            "from its start") from None
+        self.run.earlier_s += self.earlier_s
         self.progress.note(f"{self.name}: going on from its checkpoint at {info['update']} of {self.total} "
                            f"({self.file})")
         return tensors, info
@@ -460,7 +467,8 @@ class Checkpoints:
             return
         tensors, info = state()
         self.run.folder("checkpoints")
-        metadata = {"state": json.dumps({**info, "extra": self.extra})}
+        spent_s = round(self.earlier_s + time.monotonic() - self.started, 2)
+        metadata = {"state": json.dumps({**info, "extra": self.extra, "spent_s": spent_s})}
         self.run.write(self.file, safetensors_bytes(tensors, metadata=metadata))
         self.last = time.monotonic()
 
@@ -481,12 +489,12 @@ def phase(name: str, needs: str | None = None, note: str = "{name}: already done
             if needs:
                 run.require(needs)
             cluster.keep_freed_memory()
-            start = time.perf_counter()
+            start, earlier_s = time.perf_counter(), run.earlier_s
             try:
                 extra = body(run, progress, **options)  # what the phase adds to its mark: its parts' times
             except OSError as e:  # what the phase wrote before stays; it is not marked done
                 raise BadInput(f"{name}: {cannot_write(e)}") from None
-            run.mark_done(name, time.perf_counter() - start, **(extra or {}))
+            run.mark_done(name, time.perf_counter() - start + run.earlier_s - earlier_s, **(extra or {}))
             for checkpoint in (run.path / "checkpoints").glob(f"{name}*.safetensors"):
                 checkpoint.unlink()
             for part in (run.path / "groups").glob(f"{name}*"):  # the groups' marks and files, now merged
@@ -498,11 +506,12 @@ def phase(name: str, needs: str | None = None, note: str = "{name}: already done
 
 
 @contextlib.contextmanager
-def timed(parts_s: dict[str, float], name: str):
-    """Adds the block's wall time to ``parts_s[name]``."""
-    start = time.perf_counter()
+def timed(run: Run, parts_s: dict[str, float], name: str):
+    """Adds the block's wall time to ``parts_s[name]``, with what earlier attempts spent on the
+    trainings it goes on with."""
+    start, earlier_s = time.perf_counter(), run.earlier_s
     yield
-    parts_s[name] = round(parts_s.get(name, 0.0) + time.perf_counter() - start, 2)
+    parts_s[name] = round(parts_s.get(name, 0.0) + time.perf_counter() - start + run.earlier_s - earlier_s, 2)
 
 
 def save(name: str, network: torch.nn.Module, save_file, path: Path) -> None:

@@ -100,7 +100,32 @@ def test_extract_and_distill_killed_inside_a_training_resume_to_the_same_bytes(s
     assert not list((run / "checkpoints").iterdir())  # a finished phase deletes its checkpoints
 
 
-def test_a_collect_killed_halfway_goes_on_from_its_checkpoint_at_an_episode_boundary(tmp_path):
+def checkpoint_state(path):
+    with safe_open(str(path), framework="pt") as f:
+        return f.metadata(), json.loads(f.metadata()["state"])
+
+
+def test_a_resumed_phase_s_wall_time_counts_what_its_killed_attempt_spent(smoke_run, tmp_path):
+    """phases.json's times of a phase killed and resumed add what the earlier attempt's group marks
+    and checkpoints record, per part too; here they are set to hours that no smoke run takes."""
+    run = copy_of(smoke_run, tmp_path)
+    done = json.loads((run / "phases.json").read_text())
+    (run / "phases.json").write_text(json.dumps({"collect": done["collect"]}))
+    killed_when(run, ["extract", run], "extract-batch_sac")  # the teachers done, Batch SAC begun
+    mark = run / "groups" / "extract-teachers_g00.json"
+    checkpoint = run / "checkpoints" / "extract-batch_sac.safetensors"
+    metadata, state = checkpoint_state(checkpoint)
+    assert json.loads(mark.read_text())["spent_s"] > 0 and state["spent_s"] > 0
+    mark.write_text(json.dumps({**json.loads(mark.read_text()), "spent_s": 5000.0}))
+    save_file(load_file(str(checkpoint)), str(checkpoint),
+              metadata={**metadata, "state": json.dumps({**state, "spent_s": 7000.0})})
+    assert invoke("extract", run).exit_code == 0
+    extract = json.loads((run / "phases.json").read_text())["extract"]
+    assert 5000 <= extract["parts_s"]["teachers"] < 5100 and 7000 <= extract["parts_s"]["batch_sac"] < 7100
+    assert 12000 <= extract["wall_s"] < 12100
+
+
+
     run = tmp_path / "collect"
     killed_when(run, ["collect", "point", "--preset", "smoke", "--out", run], "collect")
     result = invoke("collect", "point", "--preset", "smoke", "--out", run)
