@@ -64,8 +64,10 @@ def run_figures(run: Run) -> dict:
                            **{split: report.split_score(mine, split).ratio for split in SPLITS}}
     tiMe_rows = [r for r in rows if r["method"] == "tiMe"]
     figures["left_out"] = report.left_out_note({split: report.split_score(tiMe_rows, split) for split in SPLITS})
-    done = run.done()
-    figures["wall_min"] = sum(mark["wall_s"] for mark in done.values()) / 60
+    # a phase resumed by code from before 7f9b221 holds its last attempt's time only: no measure
+    untimed = run.config.get("untimed", {}).get("phases", [])
+    done = {phase: mark for phase, mark in run.done().items() if phase not in untimed}
+    figures["wall_min"] = None if untimed else sum(mark["wall_s"] for mark in done.values()) / 60
     figures["phase_min"] = {phase: mark["wall_s"] / 60 for phase, mark in done.items()}
     figures["baselines_min"] = {phase: sum(s for part, s in mark.get("parts_s", {}).items()
                                            if part in report.BASELINES) / 60 for phase, mark in done.items()}
@@ -85,11 +87,14 @@ def wall_line(figures: list[dict]) -> str:
             continue
         extra = [f["baselines_min"][phase] for f in figures if phase in f["baselines_min"]]
         parts.append(f"{phase} {np.mean(minutes):.1f}" + (f" (baselines {np.mean(extra):.1f})" if any(extra) else ""))
-    total = np.mean([f["wall_min"] for f in figures])
-    added = np.mean([sum(f["baselines_min"].values()) for f in figures])
+    whole = [f for f in figures if f["wall_min"] is not None]
+    total = np.mean([f["wall_min"] for f in whole])
+    added = np.mean([sum(f["baselines_min"].values()) for f in whole])
     names = sorted({name for f in figures for name in f["baselines"]})
-    return (f"- wall time per run, minutes (mean over runs): {', '.join(parts)}; all phases {total:.1f}, of which "
-            f"the baselines ({', '.join(names) or 'none'}) {added:.1f} (trained in extract, rolled out in evaluate)")
+    over = f" (the {len(whole)} runs timed whole)" if len(whole) < len(figures) else ""
+    return (f"- wall time per run, minutes (mean over runs): {', '.join(parts)}; all phases{over} {total:.1f}, of "
+            f"which the baselines ({', '.join(names) or 'none'}) {added:.1f} (trained in extract, rolled out in "
+            "evaluate)")
 
 
 def family_section(family: str, runs: list[Run]) -> list[str]:
@@ -125,6 +130,9 @@ def family_section(family: str, runs: list[Run]) -> list[str]:
               f"{run.config['copied_from']['why']}): collect's and the oracle's wall times are that run's, and the "
               "copied teachers' training is in no total"
               for run in runs if "copied_from" in run.config]
+    lines += [f"- seed {run.config['seed']}: {', '.join(run.config['untimed']['phases'])} resumed "
+              f"({run.config['untimed']['why']}): left out of the wall times"
+              for run in runs if "untimed" in run.config]
     lines += [f"- seed {run.config['seed']} has no {', '.join(f['missing'])}" for run, f in zip(runs, figures)
               if f["missing"]]
     lines += [f"- seed {run.config['seed']}, tiMe's per-task means leave out: {f['left_out']}"
