@@ -125,7 +125,7 @@ def test_a_resumed_phase_s_wall_time_counts_what_its_killed_attempt_spent(smoke_
     assert 12000 <= extract["wall_s"] < 12100
 
 
-
+def test_a_collect_killed_halfway_goes_on_from_its_checkpoint_at_an_episode_boundary(tmp_path):
     run = tmp_path / "collect"
     killed_when(run, ["collect", "point", "--preset", "smoke", "--out", run], "collect")
     result = invoke("collect", "point", "--preset", "smoke", "--out", run)
