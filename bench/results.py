@@ -91,7 +91,7 @@ def wall_line(figures: list[dict]) -> str:
     total = np.mean([f["wall_min"] for f in whole])
     added = np.mean([sum(f["baselines_min"].values()) for f in whole])
     names = sorted({name for f in figures for name in f["baselines"]})
-    over = f" (the {len(whole)} runs timed whole)" if len(whole) < len(figures) else ""
+    over = f" (over the {len(whole)} of {len(figures)} runs timed whole)" if len(whole) < len(figures) else ""
     return (f"- wall time per run, minutes (mean over runs): {', '.join(parts)}; all phases{over} {total:.1f}, of "
             f"which the baselines ({', '.join(names) or 'none'}) {added:.1f} (trained in extract, rolled out in "
             "evaluate)")
