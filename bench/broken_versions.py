@@ -43,6 +43,8 @@ BROKEN = [  # (file, the right line, a broken one, the test that must catch it)
     ("bmrl/run.py", "run.mark_done(name, time.perf_counter() - start + run.earlier_s - earlier_s,",
      "run.mark_done(name, time.perf_counter() - start,", "wall_time"),  # the last attempt's time only
     ("bmrl/phases.py", 'run.earlier_s += float(mark.get("spent_s", 0.0))', "pass", "wall_time"),  # done groups: 0 s
+    ("bmrl/phases.py", "spent_s = now - last_end + run.earlier_s - resumed_by_then", "spent_s = now - last_end",
+     "wall_time"),  # a group's mark without what its checkpoint held
 ]
 TEST_FILES = {"differ_by_task": "tests/test_report.py", "no_better_than_random": "tests/test_report.py",
               "teachers_widths": "tests/test_baselines.py", "only_the_baselines": "tests/test_baselines.py",

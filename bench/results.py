@@ -6,12 +6,18 @@ Every figure comes from the runs' own files (eval/results.json scored as ``bmrl 
 phases.json's wall times and processors, config.json's settings and versions); none is typed. A run
 of another preset than ``default``, or whose settings are not today's defaults, is refused: RESULTS.md
 holds today's defaults only.
+
+Each run given is recorded in bench/records/<its folder's name>/: those three files, a few hundred KB
+where the run folder holds GBs, so that RESULTS.md can be written again from the records
+(``python bench/results.py bench/records/*``) once the run folders are gone. ``--keep FAMILY`` keeps a
+family's section of the existing RESULTS.md as it stands, for runs that have neither folder nor record.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 from datetime import date
 from pathlib import Path
@@ -31,6 +37,38 @@ from bmrl.run import Run  # noqa: E402
 METHODS = ("tiMe", "context_bcq", "teacher", "batch_sac", "bcq_merged")
 SPLITS = ("train", "validation", "sweep")
 PHASE_ORDER = ("collect", "extract", "distill", "oracle", "evaluate", "diagnose")
+RECORDED = ("config.json", "phases.json", "eval/results.json")
+NOT_GIVEN = "No run folder of the current code was given for"
+
+
+def record(run: Run, into: Path) -> None:
+    """Copy the files RESULTS.md is written from into ``into/<the run folder's name>/``. A record
+    under that name of another run (its first phase finished at another time) is refused."""
+    target = into / run.path.name
+    if target.resolve() == run.path.resolve():
+        return
+    if (target / "phases.json").exists() and started(Run.open(target, "cpu", lock=False)) != started(run):
+        raise BadInput(f"{target} records another run named {run.path.name}; rename one of the two")
+    for name in RECORDED:
+        (target / name).parent.mkdir(parents=True, exist_ok=True)
+        sac.write_atomic(target / name, (run.path / name).read_bytes())
+
+
+def started(run: Run) -> str:
+    return min(mark.get("finished", "") for mark in run.done().values())
+
+
+def kept_sections(text: str, families: list[str]) -> dict[str, list[str]]:
+    """The sections of ``families`` in an existing RESULTS.md, each from its heading to the next."""
+    sections: dict[str, list[str]] = {}
+    keeping = None
+    for line in text.splitlines():
+        if line.startswith("## ") or line.startswith(NOT_GIVEN):
+            family = line[3:].split(",")[0] if line.startswith("## ") else None
+            keeping = sections.setdefault(family, []) if family in families else None
+        if keeping is not None:
+            keeping.append(line)
+    return sections
 
 
 def not_todays_defaults(run: Run) -> list[str]:
@@ -142,13 +180,29 @@ def family_section(family: str, runs: list[Run]) -> list[str]:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("runs", nargs="+", type=Path, help="finished run folders of the default preset")
+    parser.add_argument("runs", nargs="*", type=Path, help="finished run folders of the default preset, or "
+                        "their records in bench/records/")
     parser.add_argument("--out", type=Path, default=ROOT / "RESULTS.md")
-    parser.add_argument("--beside-other-jobs", action="store_true",
-                        help="the runs shared the machine with other jobs: their wall times are no measure of speed")
+    parser.add_argument("--records", type=Path, default=ROOT / "bench" / "records",
+                        help="where each run given is recorded")
+    parser.add_argument("--keep", default="", metavar="FAMILY,...",
+                        help="families whose section of the existing --out stays as it stands")
+    parser.add_argument("--beside-other-jobs", default="", metavar="FAMILY,...",
+                        help="families whose runs shared the machine with other jobs: their wall times are no "
+                             "measure of speed")
     args = parser.parse_args(argv)
+    keep = [family for family in args.keep.split(",") if family]
+    beside = [family for family in args.beside_other_jobs.split(",") if family]
     by_family: dict[str, list[Run]] = {}
     try:
+        if unknown := [family for family in keep + beside if family not in envs.FAMILIES]:
+            raise BadInput(f"no family {', '.join(unknown)} (families: {', '.join(envs.FAMILIES)})")
+        old = args.out.read_text() if keep and args.out.exists() else ""
+        kept = kept_sections(old, keep)
+        if lacking := [family for family in keep if family not in kept]:
+            raise BadInput(f"{args.out} has no section of {', '.join(lacking)} to keep")
+        if not args.runs and not keep:
+            raise BadInput("give the run folders (or records) to write RESULTS.md from")
         for path in args.runs:
             run = Run.open(path, "cpu", lock=False)
             run.require("evaluate")
@@ -157,34 +211,47 @@ def main(argv: list[str] | None = None) -> None:
             if differ := not_todays_defaults(run):
                 raise BadInput(f"{path}'s settings are not today's defaults ({', '.join(differ[:4])}"
                                f"{', ...' if len(differ) > 4 else ''}); RESULTS.md holds today's defaults only")
+            if run.config["family"] in keep:
+                raise BadInput(f"{path} is of {run.config['family']}, whose section --keep keeps")
             others = by_family.setdefault(run.config["family"], [])
             if others and (others[0].config["mdps"], others[0].config.get("validation_tasks", [])) != (
                     run.config["mdps"], run.config.get("validation_tasks", [])):
                 raise BadInput(f"{path} has other MDPs than {others[0].path}; give one setting per family")
             others.append(run)
+        for runs in by_family.values():
+            for run in runs:
+                record(run, args.records)
     except BadInput as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
+    written = f"on {date.today().isoformat()} from {len(args.runs)} run folder(s) or their records"
+    if keep:
+        then = re.search(r"on (\d{4}-\d{2}-\d{2})", old)
+        written += (f"; the sections of {', '.join(keep)} are kept from the RESULTS.md it wrote on "
+                    f"{then.group(1) if then else 'an unrecorded date'}, whose run folders are gone")
     lines = ["# Results of the default presets", "",
-             f"Written by `python bench/results.py` on {date.today().isoformat()} from "
-             f"{len(args.runs)} run folder(s); nothing here is typed by hand. Each cell is the mean ± sample std "
-             "over seeds (n). A split's score is its ratio of sums, Σ(R - R_random) / Σ(R_reference - R_random) "
-             "over its tasks; the reference is the oracle (SAC from scratch on that task) for the test tasks, the "
-             "teachers' return for train and validation (a validation MDP's own teacher, which is all of its "
-             "that any method saw) and, interpolated between train tasks, for the sweep; the lowest test cell is "
-             "one task's (R - R_random) / (R_oracle - R_random). updates and samples: each method's gradient "
-             "updates and the transitions it saw (updates x minibatch); the merged baselines get at least the "
-             "distillation's.", ""]
-    if args.beside_other_jobs:
-        lines += ["The runs shared the machine with other jobs (one torch thread each): their wall times say "
-                  "where the time goes, not how fast a run is.", ""]
-    for family, runs in by_family.items():
-        lines += family_section(family, runs)
-    missing = [family for family in envs.FAMILIES if family not in by_family]
+             f"Written by `python bench/results.py` {written}; nothing here is typed by hand. Each cell is the "
+             "mean ± sample std over seeds (n). A split's score is its ratio of sums, Σ(R - R_random) / "
+             "Σ(R_reference - R_random) over its tasks; the reference is the oracle (SAC from scratch on that "
+             "task) for the test tasks, the teachers' return for train and validation (a validation MDP's own "
+             "teacher, which is all of its that any method saw) and, interpolated between train tasks, for the "
+             "sweep; the lowest test cell is one task's (R - R_random) / (R_oracle - R_random). updates and "
+             "samples: each method's gradient updates and the transitions it saw (updates x minibatch); the "
+             "merged baselines get at least the distillation's.", ""]
+    if beside:
+        lines += [f"The runs of {', '.join(beside)} shared the machine with other jobs (one torch thread each): "
+                  "their wall times say where the time goes, not how fast a run is.", ""]
+    for family in envs.FAMILIES:
+        if family in by_family:
+            lines += family_section(family, by_family[family])
+        elif family in kept:
+            lines += [*"\n".join(kept[family]).rstrip().splitlines(), ""]
+    missing = [family for family in envs.FAMILIES if family not in by_family and family not in keep]
     if missing:
-        lines += [f"No run folder of the current code was given for {', '.join(missing)}.", ""]
+        lines += [f"{NOT_GIVEN} {', '.join(missing)}.", ""]
     sac.write_atomic(args.out, "\n".join(lines).encode())
-    print(json.dumps({"wrote": str(args.out), "families": sorted(by_family)}))
+    print(json.dumps({"wrote": str(args.out), "families": sorted(by_family), "kept": keep,
+                      "recorded_in": str(args.records)}))
 
 
 if __name__ == "__main__":

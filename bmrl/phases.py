@@ -92,15 +92,17 @@ def run_groups(run: Run, progress: Progress, jobs: list[cluster.Job]) -> None:
         else:
             progress.note(f"{job.name}: already done")
             run.earlier_s += float(mark.get("spent_s", 0.0))  # a mark from before it was kept: unknown
-    since = [time.monotonic(), run.earlier_s]  # the last group's end, and what was resumed by then
+    last_end, resumed_by_then = time.monotonic(), run.earlier_s
 
     def on_done(job: cluster.Job, files: dict[str, bytes]) -> None:
+        nonlocal last_end, resumed_by_then
         for name, data in files.items():  # an OSError here is the phase's one line (``phase``)
             run.folder(str(Path(name).parent))
             sac.write_atomic(run.path / name, data)
         # the group's share of the phase's wall time, with what its checkpoint held from before
-        spent_s = time.monotonic() - since[0] + run.earlier_s - since[1]
-        since[:] = [time.monotonic(), run.earlier_s]
+        now = time.monotonic()
+        spent_s = now - last_end + run.earlier_s - resumed_by_then
+        last_end, resumed_by_then = now, run.earlier_s
         run.folder("groups")
         run.write(f"groups/{job.key}.json", {"files": sorted(files), "spent_s": round(spent_s, 2),
                                              "finished": datetime.now().isoformat(timespec="seconds")})

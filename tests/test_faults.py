@@ -106,19 +106,25 @@ def checkpoint_state(path):
 
 
 def test_a_resumed_phase_s_wall_time_counts_what_its_killed_attempt_spent(smoke_run, tmp_path):
-    """phases.json's times of a phase killed and resumed add what the earlier attempt's group marks
+    """phases.json's times of a phase killed and resumed add what the earlier attempts' group marks
     and checkpoints record, per part too; here they are set to hours that no smoke run takes."""
     run = copy_of(smoke_run, tmp_path)
     done = json.loads((run / "phases.json").read_text())
     (run / "phases.json").write_text(json.dumps({"collect": done["collect"]}))
-    killed_when(run, ["extract", run], "extract-batch_sac")  # the teachers done, Batch SAC begun
+
+    def spent(checkpoint, seconds):
+        metadata, state = checkpoint_state(checkpoint)
+        assert state["spent_s"] > 0
+        save_file(load_file(str(checkpoint)), str(checkpoint),
+                  metadata={**metadata, "state": json.dumps({**state, "spent_s": seconds})})
+
+    killed_when(run, ["extract", run], "extract-teachers")  # inside the teachers' training
+    spent(run / "checkpoints" / "extract-teachers.safetensors", 3000.0)
+    killed_when(run, ["extract", run], "extract-batch_sac")  # the teachers resumed and done, Batch SAC begun
     mark = run / "groups" / "extract-teachers_g00.json"
-    checkpoint = run / "checkpoints" / "extract-batch_sac.safetensors"
-    metadata, state = checkpoint_state(checkpoint)
-    assert json.loads(mark.read_text())["spent_s"] > 0 and state["spent_s"] > 0
+    assert 3000 <= json.loads(mark.read_text())["spent_s"] < 3100  # the group's mark holds its checkpoint's time
     mark.write_text(json.dumps({**json.loads(mark.read_text()), "spent_s": 5000.0}))
-    save_file(load_file(str(checkpoint)), str(checkpoint),
-              metadata={**metadata, "state": json.dumps({**state, "spent_s": 7000.0})})
+    spent(run / "checkpoints" / "extract-batch_sac.safetensors", 7000.0)
     assert invoke("extract", run).exit_code == 0
     extract = json.loads((run / "phases.json").read_text())["extract"]
     assert 5000 <= extract["parts_s"]["teachers"] < 5100 and 7000 <= extract["parts_s"]["batch_sac"] < 7100
