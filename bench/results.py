@@ -68,7 +68,7 @@ def kept_sections(text: str, families: list[str]) -> dict[str, list[str]]:
             keeping = sections.setdefault(family, []) if family in families else None
         if keeping is not None:
             keeping.append(line)
-    return sections
+    return {family: "\n".join(lines).rstrip().splitlines() for family, lines in sections.items()}
 
 
 def not_todays_defaults(run: Run) -> list[str]:
@@ -245,7 +245,7 @@ def main(argv: list[str] | None = None) -> None:
         if family in by_family:
             lines += family_section(family, by_family[family])
         elif family in kept:
-            lines += [*"\n".join(kept[family]).rstrip().splitlines(), ""]
+            lines += [*kept[family], ""]
     missing = [family for family in envs.FAMILIES if family not in by_family and family not in keep]
     if missing:
         lines += [f"{NOT_GIVEN} {', '.join(missing)}.", ""]
