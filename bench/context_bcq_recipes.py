@@ -25,15 +25,16 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from validation_scores import require_validation, validation_scores  # noqa: E402
+
 import bcq  # noqa: E402
 import tiMe  # noqa: E402
-from bmrl import context_bcq, report  # noqa: E402
+from bmrl import context_bcq  # noqa: E402
 from bmrl.errors import BadInput  # noqa: E402
-from bmrl.evaluation import evaluation_tasks, method_episodes, run_episodes, split_of  # noqa: E402
+from bmrl.evaluation import method_episodes  # noqa: E402
 from bmrl.run import Run  # noqa: E402
 
 
@@ -50,31 +51,6 @@ def trained(run: Run, overrides: dict) -> context_bcq.ContextBCQ:
                              run.seed("context_bcq"), "cpu")
 
 
-def scores(run: Run, model: context_bcq.ContextBCQ, episodes: int) -> dict:
-    """Zero-shot returns on the validation and train tasks, and each split's ratio of sums against
-    the run's teacher and random records."""
-    config = run.config
-    tasks = evaluation_tasks(config)
-    result = run_episodes(tiMe.ZeroShotAgent(model, len(tasks), run.seed("evaluate")), config["env_id"],
-                          [{config["parameter"]: t} for t in tasks], episodes, run.seed("evaluate"))
-    records = report.load_results(run.path)
-
-    def reference(method: str, task: float) -> float:
-        found = [r["return_mean"] for r in records if r["method"] == method and np.isclose(r["task"], task)]
-        if not found:
-            raise BadInput(f"{run.path}/eval/results.json has no {method} record at {task:g}: evaluate the run again")
-        return found[0]
-
-    scored = [(t, r) for t, r in zip(tasks, result["returns"]) if split_of(t, config) in ("validation", "train")]
-    out = {"returns": {f"{t:.6g}": float(r.mean()) for t, r in scored}}
-    for split in ("validation", "train"):
-        chosen = [(t, r.mean()) for t, r in scored if split_of(t, config) == split]
-        gains = sum(ret - reference("random", t) for t, ret in chosen)
-        margin = sum(reference("teacher", t) - reference("random", t) for t, _ in chosen)
-        out[split] = float(gains / margin)
-    return out
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run", type=Path)
@@ -83,9 +59,7 @@ def main() -> None:
     args = parser.parse_args()
     try:
         run = Run.open(args.run, "cpu", lock=False)
-        run.require("evaluate")
-        if not run.config.get("validation_tasks"):
-            raise BadInput(f"{args.run} has no validation MDPs: make it with --validation-mdps K")
+        require_validation(run)
         if "context_bcq" not in run.baselines:
             raise BadInput(f"{args.run} has no context_bcq (its teachers are not BCQ, or --baselines left it out)")
         recipes = [(name, json.loads(overrides)) for name, overrides in args.recipe]
@@ -104,7 +78,7 @@ def main() -> None:
         try:
             model = trained(run, overrides)
             train_s = time.perf_counter() - start
-            got = scores(run, model, episodes)
+            got = validation_scores(run, model, episodes)
         except (TypeError, BadInput) as e:  # an override no settings class takes; a record missing
             print(f"error: --recipe {name}: {e}", file=sys.stderr)
             sys.exit(2)

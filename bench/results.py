@@ -7,7 +7,7 @@ phases.json's wall times and processors, config.json's settings and versions); n
 of another preset than ``default``, or whose settings are not today's defaults, is refused: RESULTS.md
 holds today's defaults only.
 
-Each run given is recorded in bench/records/<its folder's name>/: those three files, a few hundred KB
+Each run given is recorded in bench/records/<its folder's name>/: those three files and the diagnosis, a few hundred KB
 where the run folder holds GBs, so that RESULTS.md can be written again from the records
 (``python bench/results.py bench/records/*``) once the run folders are gone. ``--keep FAMILY`` keeps a
 family's section of the existing RESULTS.md as it stands, for runs that have neither folder nor record.
@@ -38,6 +38,8 @@ METHODS = ("tiMe", "context_bcq", "teacher", "batch_sac", "bcq_merged")
 SPLITS = ("train", "validation", "sweep")
 PHASE_ORDER = ("collect", "extract", "distill", "oracle", "evaluate", "diagnose")
 RECORDED = ("config.json", "phases.json", "eval/results.json")
+# Not read here, but what docs/known-limits.md reads a run's losses from once its folder is gone.
+ALSO_RECORDED = ("eval/diagnosis.json",)
 NOT_GIVEN = "No run folder of the current code was given for"
 
 
@@ -49,7 +51,7 @@ def record(run: Run, into: Path) -> None:
         return
     if (target / "phases.json").exists() and started(Run.open(target, "cpu", lock=False)) != started(run):
         raise BadInput(f"{target} records another run named {run.path.name}; rename one of the two")
-    for name in RECORDED:
+    for name in RECORDED + tuple(name for name in ALSO_RECORDED if (run.path / name).exists()):
         (target / name).parent.mkdir(parents=True, exist_ok=True)
         sac.write_atomic(target / name, (run.path / name).read_bytes())
 
