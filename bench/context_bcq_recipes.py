@@ -28,7 +28,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from validation_scores import require_validation, validation_scores  # noqa: E402
+from validation_scores import parsed_recipes, require_validation, validation_scores  # noqa: E402
 
 import bcq  # noqa: E402
 import tiMe  # noqa: E402
@@ -62,13 +62,7 @@ def main() -> None:
         require_validation(run)
         if "context_bcq" not in run.baselines:
             raise BadInput(f"{args.run} has no context_bcq (its teachers are not BCQ, or --baselines left it out)")
-        recipes = [(name, json.loads(overrides)) for name, overrides in args.recipe]
-        bad = [name for name, overrides in recipes if not isinstance(overrides, dict)]
-        if bad:
-            raise BadInput(f"--recipe {bad[0]}: its overrides must be a JSON object")
-    except json.JSONDecodeError as e:
-        print(f"error: a --recipe's overrides are not JSON ({e})", file=sys.stderr)
-        sys.exit(2)
+        recipes = parsed_recipes(args.recipe)
     except BadInput as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)

@@ -30,7 +30,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from validation_scores import require_validation, validation_scores  # noqa: E402
+from validation_scores import parsed_recipes, require_validation, validation_scores  # noqa: E402
 
 import sac  # noqa: E402
 import tiMe  # noqa: E402
@@ -55,18 +55,12 @@ def main() -> None:
     args = parser.parse_args()
     try:
         run = Run.open(args.run, "cpu", lock=False)
-        recipes = [(name, json.loads(overrides)) for name, overrides in args.recipe]
-        bad = [name for name, overrides in recipes if not isinstance(overrides, dict)]
-        if bad:
-            raise BadInput(f"--recipe {bad[0]}: its overrides must be a JSON object")
+        recipes = parsed_recipes(args.recipe)
         base = tiMe.TiMeConfig(**run.config["phases"]["distill"])
         configs = {name: replace(base, **overrides) for name, overrides in recipes}
         validated = bool(run.config.get("validation_tasks"))
         if validated:
             require_validation(run)
-    except json.JSONDecodeError as e:
-        print(f"error: a --recipe's overrides are not JSON ({e})", file=sys.stderr)
-        sys.exit(2)
     except (TypeError, ValueError) as e:  # an override TiMeConfig does not take, or a bad value
         print(f"error: a --recipe's overrides: {e}", file=sys.stderr)
         sys.exit(2)

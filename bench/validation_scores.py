@@ -7,6 +7,7 @@ run's own model gets the run's own returns; the test and sweep tasks' returns ar
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
@@ -18,6 +19,20 @@ from bmrl import report  # noqa: E402
 from bmrl.errors import BadInput  # noqa: E402
 from bmrl.evaluation import evaluation_tasks, run_episodes, split_of  # noqa: E402
 from bmrl.run import Run  # noqa: E402
+
+
+def parsed_recipes(recipes: list[list[str]]) -> list[tuple[str, dict]]:
+    """``--recipe NAME JSON`` pairs as (name, overrides); overrides that are not a JSON object: BadInput."""
+    parsed = []
+    for name, text in recipes:
+        try:
+            overrides = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise BadInput(f"--recipe {name}: its overrides are not JSON ({e})") from None
+        if not isinstance(overrides, dict):
+            raise BadInput(f"--recipe {name}: its overrides must be a JSON object")
+        parsed.append((name, overrides))
+    return parsed
 
 
 def require_validation(run: Run) -> None:
