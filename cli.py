@@ -97,7 +97,9 @@ def drawn(table: report.Table) -> RichTable:
 
 def print_tables(run: Run, results: bool = True) -> None:
     """The results table (none with no env), what the distillation kept and the diagnosis, where there."""
-    tables = [checked(make, run.path) for make in (report.fidelity_table, report.diagnosis_table, report.visits_table)]
+    tables = [checked(make, run.path) for make in (report.fidelity_table, report.diagnosis_table,
+                                                   lambda path: report.diagnosis_table(path, "validation"),
+                                                   report.visits_table)]
     if results and not run.offline:
         tables.insert(0, checked(report.results_table, run.path, run.config))
     for table in tables:  # built first: a damaged record stops the report before it prints half

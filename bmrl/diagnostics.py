@@ -2,9 +2,10 @@
 
 ``fidelity`` measures Q_S, G_S and xi_S against the teachers on transitions held out of training
 (does Q_S rank G_j's candidates as Q_j does, is G_S conditioned on the MDP, does the embedding carry
-the task); ``diagnosis`` rolls tiMe out on the train tasks with its parts swapped for the teachers'
-one at a time (``PartSwapAgent``), and ``fidelity_at_visits`` repeats the fidelity measurement at
-the states the policies visit. docs/diagnosis.md explains how to read them.
+the task); ``diagnosis`` rolls tiMe out on the train tasks (and on the validation MDPs, against
+their own teachers) with its parts swapped for the teachers' one at a time (``PartSwapAgent``), and
+``fidelity_at_visits`` repeats the fidelity measurement at the states the policies visit.
+docs/diagnosis.md explains how to read them.
 """
 
 from __future__ import annotations
@@ -203,15 +204,18 @@ class PartSwapAgent(tiMe.ZeroShotAgent):
 
 
 def diagnosis(run: Run, model: tiMe.TiMe, teachers: tiMe.Teachers, batches: list[dict[str, np.ndarray]],
-              held_out: list[dict[str, np.ndarray]], progress: Progress, episodes: int) -> dict:
-    """Which part of tiMe loses the return, by rollouts on every train task: the teacher; tiMe with
-    one part swapped for the teacher's (its candidates ranked by Q_S, tiMe's candidates ranked by
-    Q_j: both with the embedding fixed to the MDP's mean over buffer contexts, so that identifying
-    the MDP is not in question); tiMe with that fixed embedding; tiMe as tested (zero embedding,
-    then its own transitions); random. ``vs_teacher`` is (R - R_random) / (R_teacher - R_random) per
-    task, then the mean. With BCQ teachers, also what tiMe kept of them where the teacher and tiMe
-    go (``fidelity_at_visits``)."""
+              held_out: list[dict[str, np.ndarray]], progress: Progress, episodes: int,
+              mdps: list[int] | None = None) -> dict:
+    """Which part of tiMe loses the return, by rollouts on the MDPs ``mdps`` (the run's indices;
+    the distilled ones unless given), ``teachers``, ``batches`` and ``held_out`` being theirs: the
+    teacher; tiMe with one part swapped for the teacher's (its candidates ranked by Q_S, tiMe's
+    candidates ranked by Q_j: both with the embedding fixed to the MDP's mean over buffer contexts,
+    so that identifying the MDP is not in question); tiMe with that fixed embedding; tiMe as tested
+    (zero embedding, then its own transitions); random. ``vs_teacher`` is (R - R_random) /
+    (R_teacher - R_random) per task, then the mean. With BCQ teachers, also what tiMe kept of them
+    where the teacher and tiMe go (``fidelity_at_visits``)."""
     config, seed = run.config, run.seed("diagnose")
+    mdps = run.distilled_rows if mdps is None else mdps
     rows = list(range(teachers.k))
     fixed = buffer_embeddings(model, batches, seed=seed)
     swap = lambda **parts: PartSwapAgent(model, teachers, rows, embedding=fixed, seed=seed, **parts)  # noqa: E731
@@ -227,9 +231,9 @@ def diagnosis(run: Run, model: tiMe.TiMe, teachers: tiMe.Teachers, batches: list
                else f"its last {model.config.recent_context_size}")
     policies["tiMe as tested"] = (own, "Q_S", f"zero, then {context}", tiMe.ZeroShotAgent(model, teachers.k, seed))
     policies["random"] = ("uniform", "", "", random_policy(rng, max_action, act_dim))
-    tasks = [config["train_tasks"][k] for k in run.distilled_rows]
+    tasks = [config["train_tasks"][k] for k in mdps]
     env_kwargs = [{config["parameter"]: t} for t in tasks]
-    bar = progress.bar("diagnose", len(policies))
+    bar = progress.bar("diagnose" if mdps == run.distilled_rows else "diagnose validation", len(policies))
     results = {}
     for name, (*_, policy) in policies.items():
         progress.update(bar, status=name)
@@ -297,10 +301,15 @@ def diagnose(run: Run, progress: Progress, episodes: int | None = None) -> None:
     if run.offline:
         progress.note(NO_ENV.format(phase="diagnose"))
         return
-    batches = run.distilled_batches(progress)
+    every = run.distilled_batches(progress)
     model = run.model()
-    teachers = run.teachers(run.distilled_rows)
-    train, held_out = split_holdout(batches, model.config.holdout_fraction, run.seed("distill"))
-    result = diagnosis(run, model, teachers, train, held_out, progress, checked_episodes(episodes, run.config))
+    distilled, episodes = run.distilled_rows, checked_episodes(episodes, run.config)
+    train, held_out = split_holdout([every[k] for k in distilled], model.config.holdout_fraction,
+                                    run.seed("distill"))
+    result = diagnosis(run, model, run.teachers(distilled), train, held_out, progress, episodes)
+    if validation := run.validation_rows:  # tiMe saw none of their data: all of it is held out
+        unseen = [every[k] for k in validation]
+        result["validation"] = diagnosis(run, model, run.teachers(validation), unseen, unseen, progress, episodes,
+                                         validation)
     run.folder("eval")
     run.write("eval/diagnosis.json", result)

@@ -414,14 +414,22 @@ def record_problem(name: str, found: dict) -> str | None:
         if not isinstance(found["probe"], dict) or "r2_buffer" not in found["probe"]:
             return "its probe lacks r2_buffer"
     if name == "eval/diagnosis.json":
-        rows = found["rows"]
-        if not isinstance(rows, list) or not all(isinstance(row, dict) for row in rows):
-            return "its rows are not records"
-        if missing := sorted({key for row in rows for key in DIAGNOSIS_ROW_KEYS if key not in row}):
-            return f"a row lacks {', '.join(missing)}"
-        # each row is scored against these two
-        if rows and (missing := [p for p in ("teacher", "random") if p not in {row["policy"] for row in rows}]):
-            return f"it has no {' or '.join(missing)} row"
+        validation = found.get("validation", {"tasks": [], "rows": []})
+        if not isinstance(validation, dict) or not {"tasks", "rows"} <= set(validation):
+            return "its validation part lacks tasks or rows"
+        return diagnosis_rows_problem(found["rows"]) or diagnosis_rows_problem(validation["rows"])
+    return None
+
+
+def diagnosis_rows_problem(rows) -> str | None:
+    """What the diagnosis's rows of one split lack, or None."""
+    if not isinstance(rows, list) or not all(isinstance(row, dict) for row in rows):
+        return "its rows are not records"
+    if missing := sorted({key for row in rows for key in DIAGNOSIS_ROW_KEYS if key not in row}):
+        return f"a row lacks {', '.join(missing)}"
+    # each row is scored against these two
+    if rows and (missing := [p for p in ("teacher", "random") if p not in {row["policy"] for row in rows}]):
+        return f"it has no {' or '.join(missing)} row"
     return None
 
 
@@ -503,24 +511,26 @@ def failure_split(returns: list[float], random: list[float], teacher: list[float
     return failed / len(returns), float(np.mean(kept)) if kept else None
 
 
-def diagnosis_table(run: Path) -> Table | None:
-    """Which part of tiMe loses the return: rollouts on the train tasks with parts swapped, each
-    scored against the teachers as the results table scores a split."""
+def diagnosis_table(run: Path, split: str = "train") -> Table | None:
+    """Which part of tiMe loses the return: rollouts on the train tasks (or the validation MDPs)
+    with parts swapped, each scored against the teachers as the results table scores a split."""
     diagnosis = load_json(run, "eval/diagnosis.json")
+    if diagnosis is not None and split == "validation":
+        diagnosis = diagnosis.get("validation")
     if diagnosis is None:
         return None
     by_policy = {row["policy"]: np.asarray(row["returns"]) for row in diagnosis["rows"]}
     random, margin = by_policy["random"], by_policy["teacher"] - by_policy["random"]
     kept = margin >= TEACHER_FLOOR * np.median(margin)
     left_out = [f"{task:.4g}" for task, keep in zip(diagnosis["tasks"], kept) if not keep]
-    table = Table(title=f"diagnosis on the {len(diagnosis['tasks'])} train tasks: {run.name}",
+    table = Table(title=f"diagnosis on the {len(diagnosis['tasks'])} {split} tasks: {run.name}",
                   caption="vs teacher: Σ(R - R_random) / Σ(R_teacher - R_random) over the tasks / the mean of the "
                           "per-task ratios"
                           + (f" ({len(left_out)} task(s) left out of the mean, {', '.join(left_out)}: teachers within "
                              f"{TEACHER_FLOOR:g} of their median margin over random)" if left_out else "")
                           + "; failed: share of tasks below halfway from R_random to R_teacher; the rest: the mean "
                           "vs teacher on the others")
-    for column in ("policy", "candidates from", "ranked by", "embedding", "train return", "vs teacher",
+    for column in ("policy", "candidates from", "ranked by", "embedding", f"{split} return", "vs teacher",
                    "failed", "the rest", "velocity"):
         table.add_column(column, justify="left" if column in ("policy", "candidates from", "ranked by",
                                                               "embedding") else "right")

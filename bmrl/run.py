@@ -278,6 +278,12 @@ class Run:
         return [k for k, t in enumerate(self.config["train_tasks"]) if not np.isclose(t, held).any()]
 
     @property
+    def validation_rows(self) -> list[int]:
+        """The validation MDPs (their indices): their data and teachers are made, and nothing that
+        learns from several MDPs sees them."""
+        return [k for k in range(len(self.config["train_tasks"])) if k not in self.distilled_rows]
+
+    @property
     def baselines(self) -> list[str]:
         """The baselines the run trains and evaluates beside tiMe; for a run from before
         ``--baselines``, those its extract phase made (all, before it ran)."""
@@ -380,14 +386,14 @@ class Run:
         return self.config["phases"]["extract"]["recent_fraction"]
 
     def distilled_batches(self, progress: Progress | None = None) -> list[dict[str, np.ndarray]]:
-        """The batches the run's model was distilled on (``distilled_rows``), its held-out share
-        among them, as model/fidelity.json records (config.json's share may have been edited since)."""
+        """Every MDP's batch as the run's model was distilled on them (the ``distilled_rows``' batches,
+        their held-out share among them), by the share model/fidelity.json records (config.json's
+        may have been edited since)."""
         kept = read_json(self.path / "model" / "fidelity.json", "the distill phase's record",
                          "re-run `bmrl distill`")
         if kept is None or "recent_fraction" not in kept:
             raise BadInput(f"{self.path}/model/fidelity.json is missing or damaged: re-run `bmrl distill`")
-        batches = self.teacher_batches(progress, kept["recent_fraction"])
-        return [batches[k] for k in self.distilled_rows]
+        return self.teacher_batches(progress, kept["recent_fraction"])
 
     def weights(self, name: str, file: str, load, k: int | None = None):
         """A weights file of the run, checked against the run's env and (given ``k``) its number of agents."""

@@ -244,6 +244,11 @@ def test_a_record_that_parses_but_is_not_the_phase_s_is_one_line(smoke_run, tmp_
                       ([1, 2], "its rows are not records")):
         (run / "eval" / "diagnosis.json").write_text(json.dumps({**diagnosis, "rows": rows}))
         assert_bad_input(invoke("report", run), f"diagnosis.json is damaged ({why})")
+        validation = {"tasks": diagnosis["tasks"], "rows": rows}
+        (run / "eval" / "diagnosis.json").write_text(json.dumps({**diagnosis, "validation": validation}))
+        assert_bad_input(invoke("report", run), f"diagnosis.json is damaged ({why})")
+    (run / "eval" / "diagnosis.json").write_text(json.dumps({**diagnosis, "validation": {"tasks": [0.5]}}))
+    assert_bad_input(invoke("report", run), "diagnosis.json is damaged (its validation part lacks tasks or rows)")
     (run / "eval" / "diagnosis.json").write_text(json.dumps(diagnosis))
     fidelity = json.loads((smoke_run / "model" / "fidelity.json").read_text())
     (run / "model" / "fidelity.json").write_text(json.dumps({**fidelity, "probe": {}}))

@@ -5,13 +5,16 @@ import json
 
 import numpy as np
 import pytest
+import torch
 from helpers import assert_bad_input, invoke
 
 import sac
 import tiMe
-from bmrl import phases, report
+from bmrl import diagnostics, phases, report
 from bmrl.config import validation_tasks
 from bmrl.errors import BadInput
+from bmrl.progress import PrintProgress
+from bmrl.run import Run
 from bmrl.run import recent as run_recent
 
 
@@ -53,7 +56,20 @@ def test_validation_mdps_are_held_out_of_training_and_scored_against_their_teach
     assert seen["tiMe"][0] < others  # the distillation: not MDP 2, and not its held-out share of the others
     fidelity = json.loads((out / "model" / "fidelity.json").read_text())
     assert [row["task"] for row in fidelity["per_task"]] == pytest.approx([0.1, 0.175, 0.325, 0.4])
-    assert json.loads((out / "eval" / "diagnosis.json").read_text())["tasks"] == pytest.approx([0.1, 0.175, 0.325, 0.4])
+    diagnosis = json.loads((out / "eval" / "diagnosis.json").read_text())
+    assert diagnosis["tasks"] == pytest.approx([0.1, 0.175, 0.325, 0.4])
+    # the validation MDP is diagnosed too, against its own teacher, on all of its data
+    assert diagnosis["validation"]["tasks"] == [0.25]
+    assert [row["policy"] for row in diagnosis["validation"]["rows"]] == [row["policy"] for row in diagnosis["rows"]]
+    assert "diagnosis on the 1 validation tasks" in result.output and "diagnosis on the 4 train tasks" in result.output
+    given = []
+    monkeypatch.setattr(diagnostics, "diagnosis", lambda run, model, teachers, batches, held_out, *a: (
+        given.append((teachers, batches, held_out, a)), {})[1])
+    phases.diagnose(Run.open(out, "cpu"), PrintProgress(lambda _: None), again=True)
+    teachers, batches, held_out, (_, _, mdps) = given[1]
+    own = Run.open(out, "cpu").teachers([2]).agent.state_dict()
+    assert mdps == [2] and all(torch.equal(value, own[key]) for key, value in teachers.agent.state_dict().items())
+    assert len(batches[0]["rewards"]) == len(held_out[0]["rewards"]) == recent[2]
     records = json.loads((out / "eval" / "results.json").read_text())
     at = {r["method"]: r for r in records if np.isclose(r["task"], 0.25)}
     assert at["tiMe"]["split"] == at["teacher"]["split"] == "validation"
