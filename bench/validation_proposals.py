@@ -60,12 +60,14 @@ def main() -> None:
         held = run.validation_rows
         if not held:
             raise BadInput(f"{run.path} has no validation MDPs: make it with --validation-mdps K")
+        if set(held) & {k + step for k in held for step in (-1, 1)}:
+            raise BadInput(f"{run.path}: two validation MDPs are neighbours, so one has no train MDP beside it")
     except BadInput as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
     config, seed = run.config, run.seed("diagnose")
-    every, model, teachers = run.distilled_batches(), run.model(), run.teachers(held)
-    beside = [(k - 1, k + 1) for k in held]  # validation MDPs are never the ends, nor next to each other
+    every, model, teachers = run.batches_as_distilled(), run.model(), run.teachers(held)
+    beside = [(k - 1, k + 1) for k in held]  # validation MDPs are never the ends
     own = buffer_embeddings(model, [every[k] for k in held], seed=seed)
     neighbours = torch.stack([buffer_embeddings(model, [every[a], every[b]], seed=seed) for a, b in beside])
     midpoint = neighbours.mean(1, keepdim=True)

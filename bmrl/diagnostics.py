@@ -301,7 +301,7 @@ def diagnose(run: Run, progress: Progress, episodes: int | None = None) -> None:
     if run.offline:
         progress.note(NO_ENV.format(phase="diagnose"))
         return
-    every = run.distilled_batches(progress)
+    every = run.batches_as_distilled(progress)
     model = run.model()
     distilled, episodes = run.distilled_rows, checked_episodes(episodes, run.config)
     train, held_out = split_holdout([every[k] for k in distilled], model.config.holdout_fraction,

@@ -281,7 +281,8 @@ class Run:
     def validation_rows(self) -> list[int]:
         """The validation MDPs (their indices): their data and teachers are made, and nothing that
         learns from several MDPs sees them."""
-        return [k for k in range(len(self.config["train_tasks"])) if k not in self.distilled_rows]
+        distilled = set(self.distilled_rows)
+        return [k for k in range(len(self.config["train_tasks"])) if k not in distilled]
 
     @property
     def baselines(self) -> list[str]:
@@ -385,10 +386,10 @@ class Run:
     def recent_fraction(self) -> float:
         return self.config["phases"]["extract"]["recent_fraction"]
 
-    def distilled_batches(self, progress: Progress | None = None) -> list[dict[str, np.ndarray]]:
-        """Every MDP's batch as the run's model was distilled on them (the ``distilled_rows``' batches,
-        their held-out share among them), by the share model/fidelity.json records (config.json's
-        may have been edited since)."""
+    def batches_as_distilled(self, progress: Progress | None = None) -> list[dict[str, np.ndarray]]:
+        """Every MDP's batch read as the run's model was distilled on the ``distilled_rows``' (their
+        held-out share among them): by the share model/fidelity.json records (config.json's may
+        have been edited since)."""
         kept = read_json(self.path / "model" / "fidelity.json", "the distill phase's record",
                          "re-run `bmrl distill`")
         if kept is None or "recent_fraction" not in kept:
