@@ -95,16 +95,20 @@ def drawn(table: report.Table) -> RichTable:
     return out
 
 
-def print_tables(run: Run, results: bool = True) -> None:
-    """The results table (none with no env), what the distillation kept and the diagnosis, where there."""
+def built_tables(run: Run, results: bool = True) -> list:
+    """The results table (none with no env), what the distillation kept and the diagnosis, where there:
+    built before anything is drawn or printed, so that a damaged record stops the command first."""
     tables = [checked(make, run.path) for make in (report.fidelity_table, report.diagnosis_table,
                                                    lambda path: report.diagnosis_table(path, "validation"),
                                                    report.visits_table)]
     if results and not run.offline:
         tables.insert(0, checked(report.results_table, run.path, run.config))
-    for table in tables:  # built first: a damaged record stops the report before it prints half
-        if table is not None:
-            console.print(drawn(table))
+    return [table for table in tables if table is not None]
+
+
+def print_tables(tables: list) -> None:
+    for table in tables:
+        console.print(drawn(table))
 
 
 # --------------------------------------------------------------------------- options, declared once
@@ -210,7 +214,7 @@ def evaluate_command(
         folder = how_to_run(checkpoint_every, engine, ray_address)(Run.open(run, device))
         with progress_display() as progress:
             evaluate_run(folder, progress, task, episodes, with_oracle)
-        print_tables(folder)
+        print_tables(built_tables(folder))
 
 
 @app.command("diagnose")
@@ -221,7 +225,7 @@ def diagnose_command(run: Path = typer.Argument(..., help="a run folder with a d
         folder = Run.open(run, device)
         with progress_display() as progress:
             diagnose(folder, progress, again=True, episodes=checked_episodes(episodes, folder.config))
-        print_tables(folder, results=False)
+        print_tables(built_tables(folder, results=False))
 
 
 @app.command("report")
@@ -230,11 +234,11 @@ def report_command(runs: list[Path] = typer.Argument(..., help="run folder(s); s
     """Results table and figures (PNG in RUN/plots) from a run's files."""
     with one_line_errors():
         folders = Run.open_evaluated(runs)
-        paths = [path for run in runs for path in checked(plots.make_plots, run)]
-        for folder in folders:
-            print_tables(folder)
+        tables = [table for folder in folders for table in built_tables(folder)]
         if len(runs) > 1:
-            console.print(drawn(checked(report.seed_table, runs, folders[0].config)))
+            tables.append(checked(report.seed_table, runs, folders[0].config))
+        paths = [path for run in runs for path in checked(plots.make_plots, run)]
+        print_tables(tables)
     for path in paths:
         console.print(f"wrote {path}")
 
@@ -254,8 +258,9 @@ def run(
         folder = pipeline(ctx, [phase for phase in PHASES if with_oracle or phase is not oracle],
                           given(ctx, "mdps", "preset", "seed", "precision", "groups", "validation_mdps",
                                 "baselines"))
+        tables = built_tables(folder)
         paths = checked(plots.make_plots, folder.path)
-        print_tables(folder)
+        print_tables(tables)
     console.print("wall time: " + ", ".join(f"{p} {v['wall_s']:.0f} s" for p, v in folder.done().items()))
     for path in paths:
         console.print(f"wrote {path}")

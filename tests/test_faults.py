@@ -180,19 +180,18 @@ def test_a_failed_write_is_one_line_and_leaves_no_temp_file(smoke_run, tmp_path,
     assert (fresh / "buffers" / "task_00.npz").exists()  # what was written before the fault stays
 
 
-@pytest.mark.parametrize("damage", ["empty", "truncated", "random bytes", "not a record"])
-def test_damaged_bookkeeping_stops_the_command_and_says_how_to_recover(smoke_run, tmp_path, damage):
+def test_damaged_bookkeeping_stops_the_command_and_says_how_to_recover(smoke_run, tmp_path):
     run = copy_of(smoke_run, tmp_path)
     phases = run / "phases.json"
     text = phases.read_bytes()
-    phases.write_bytes({"empty": b"", "truncated": text[:len(text) // 2], "random bytes": bytes(range(256)),
-                        "not a record": b"[1, 2]"}[damage])
-    before = snapshot(run)
-    for args in (("run", "point", "--preset", "smoke", "--out", run), ("evaluate", run), ("report", run)):
-        result = invoke(*args)
-        assert "phases.json is damaged" in result.output and "delete it to redo every phase" in result.output
-        assert result.exit_code == 2 and "Traceback" not in result.output
-    assert snapshot(run) == before
+    for damage in (b"", text[:len(text) // 2], bytes(range(256)), b"[1, 2]"):  # empty, truncated, noise, no record
+        phases.write_bytes(damage)
+        before = snapshot(run)
+        for args in (("run", "point", "--preset", "smoke", "--out", run), ("evaluate", run), ("report", run)):
+            result = invoke(*args)
+            assert "phases.json is damaged" in result.output and "delete it to redo every phase" in result.output
+            assert result.exit_code == 2 and "Traceback" not in result.output
+        assert snapshot(run) == before
     # the recovery it names: without phases.json the run starts over, and every phase is redone
     phases.unlink()
     assert invoke("run", "point", "--preset", "smoke", "--no-oracle", "--out", run).exit_code == 0
@@ -232,8 +231,10 @@ def test_a_mistyped_or_out_of_range_setting_in_config_is_one_line(smoke_run, tmp
 
 def test_a_record_that_parses_but_is_not_the_phase_s_is_one_line(smoke_run, tmp_path):
     run = copy_of(smoke_run, tmp_path)
+    shutil.rmtree(run / "plots")
     (run / "model" / "fidelity.json").write_text("[1, 2]")
     assert_bad_input(invoke("report", run), "fidelity.json is damaged (not a JSON object)")
+    assert not (run / "plots").exists()  # the records are read before anything is drawn
     assert_bad_input(invoke("diagnose", run), "fidelity.json is damaged (not a JSON object)")
     run = copy_of(smoke_run, tmp_path, "second")
     (run / "eval" / "diagnosis.json").write_text(json.dumps({"tasks": [0.0]}))

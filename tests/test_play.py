@@ -84,13 +84,13 @@ def test_an_env_of_other_spaces_is_one_clear_error(point_without_oracle):
         bmrl.make_env("point", task=4.0)
 
 
-def test_play_writes_a_frame_per_step_of_hopper(hopper_run, tmp_path):
+def test_play_writes_a_frame_every_nth_step_of_hopper(hopper_run, tmp_path):
     video = tmp_path / "hopper.gif"
-    result = invoke("play", hopper_run, "--task", "0.8", "--video", video)
+    result = invoke("play", hopper_run, "--task", "0.8", "--video", video, "--every", "4")
     assert result.exit_code == 0, result.output
     steps = int(re.search(r"tiMe episode 0: return -?[\d.]+ over (\d+) steps, mean velocity", result.output)[1])
     with Image.open(video) as gif:
-        assert gif.n_frames == steps and gif.size == (320, 272)
+        assert gif.n_frames == -(-steps // 4) and gif.size == (320, 272)  # steps 1, 5, 9, ...
     assert not list(tmp_path.glob(".*part*"))
 
 
