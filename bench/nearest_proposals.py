@@ -23,6 +23,7 @@ import json
 import sys
 import time
 from dataclasses import replace
+from functools import partial
 from pathlib import Path
 
 import torch
@@ -76,7 +77,7 @@ def main() -> None:
     anchors = buffer_embeddings(model, [every[k] for k in run.distilled_rows], seed=run.seed("diagnose"))
     episodes = method_episodes("tiMe", None, run.config)
     for nearest in args.nearest:
-        agent = lambda m, n, seed: NearestTrainProposals(m, n, seed, anchors, nearest, not args.no_own)  # noqa: E731, B023
+        agent = partial(NearestTrainProposals, anchors=anchors, nearest=nearest, own=not args.no_own)
         start = time.perf_counter()
         scores = validation_scores(run, model, episodes, agent)
         now = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="minutes")
