@@ -14,8 +14,9 @@ Each loss term but the super-Q loss is rescaled to the super-Q loss's magnitude 
 Acting is zero-shot: no parameter update at test time; the embedding is zero at the start of an
 episode and afterwards is f of the episode's latest ``test_context_size`` transitions, or of all
 of them (``test_context``). With BCQ teachers the policy is BCQ's (propose with G_S, perturb with
-xi_S, argmax Q_S); with Batch SAC teachers (the toy) it is random shooting: the argmax of Q_S over
-uniformly random actions.
+xi_S, argmax Q_S), and with ``act_nearest`` G_S also proposes at the train MDPs' embeddings
+nearest M (kept with the model when the training ends; not in the paper); with Batch SAC teachers
+(the toy) it is random shooting: the argmax of Q_S over uniformly random actions.
 
 Minibatches are stratified, ``batch_per_task`` transitions from every train MDP, so each batched
 teacher evaluates its own slice in one call: Algorithm 1's "pick an MDP j at random", drawn evenly.
@@ -82,6 +83,9 @@ class TiMeConfig:
                                               "embedding that opens a test episode (not in the paper)")
     shooting_candidates: int = _doc(100, "random actions per step when acting by random shooting")
     act_candidates: int = _doc(10, "G_S proposals per step when acting BCQ's way")
+    act_nearest: int = _doc(0, "when acting BCQ's way, G_S also proposes at the embeddings of this many train MDPs "
+                               "nearest the inferred one, an equal share of act_candidates at each, all ranked "
+                               "at the inferred one (not in the paper; docs/presets.md)")
     phi: float = _doc(0.05, "largest perturbation of xi_S, a fraction of max_action (BCQ teachers set theirs)")
     holdout_fraction: float = _doc(0.02, "share of each MDP's transitions the pipeline holds out of training, "
                                          "to measure the fidelity to the teachers on")
@@ -97,6 +101,8 @@ class TiMeConfig:
             raise ValueError(f"precision must be one of {', '.join(sac.PRECISIONS)}, got {self.precision!r}")
         if self.ranking_candidates < 2:
             raise ValueError(f"ranking_candidates must be at least 2 (it ranks them), got {self.ranking_candidates}")
+        if not 0 <= self.act_nearest < self.act_candidates:
+            raise ValueError(f"act_nearest must be in [0, act_candidates), got {self.act_nearest}")
         if self.test_context_size < 0:
             raise ValueError(f"test_context_size must be >= 0, got {self.test_context_size}")
         if self.test_context not in TEST_CONTEXTS:
@@ -158,11 +164,11 @@ class TiMe(nn.Module):
     on are O(1), and a regression on raw targets blurs exactly those differences."""
 
     def __init__(self, obs_dim: int, act_dim: int, max_action: float, config: TiMeConfig,
-                 bcq_heads: bool, latent_dim: int = 0):
+                 bcq_heads: bool, latent_dim: int = 0, train_mdps: int = 0):
         super().__init__()
         c = config
         self.obs_dim, self.act_dim, self.max_action, self.config = obs_dim, act_dim, float(max_action), c
-        self.bcq_heads, self.latent_dim = bcq_heads, latent_dim
+        self.bcq_heads, self.latent_dim, self.train_mdps = bcq_heads, latent_dim, train_mdps
         self.layout = transition_layout(obs_dim, act_dim)
         self.transition_dim = 2 * obs_dim + act_dim + 1
         m = c.embedding_dim
@@ -170,6 +176,9 @@ class TiMe(nn.Module):
         self.register_buffer("transition_std", torch.ones(self.transition_dim))
         self.register_buffer("q_mean", torch.zeros(()))
         self.register_buffer("q_std", torch.ones(()))
+        # each train MDP's mean embedding, set when the training ends (act_nearest proposes there);
+        # None (and not saved) where the train MDPs are not known: models saved before it
+        self.register_buffer("train_embeddings", torch.zeros(train_mdps, m) if train_mdps else None)
         self.context_encoder = ContextEncoder(self.transition_dim, c)
         self.state_action_encoder = mlp(obs_dim + act_dim, c.state_action_width, c.state_action_layers,
                                         c.state_action_dim)
@@ -219,6 +228,13 @@ class TiMe(nn.Module):
         features = self.state_action_encoder(torch.cat([self.normalize_obs(obs), actions], -1))
         out = head(self.predictor, torch.cat([features, embedding], -1))
         return out[..., :-1], out[..., -1:]
+
+    def require_train_embeddings(self) -> None:
+        """Acting with act_nearest needs at least that many train MDPs' embeddings; else a ValueError."""
+        known = 0 if self.train_embeddings is None else len(self.train_embeddings)
+        if self.bcq_heads and self.config.act_nearest > known:
+            raise ValueError(f"act_nearest {self.config.act_nearest}, but the model holds the embeddings of "
+                             f"{known} train MDPs" + ("" if known else " (it was saved before it kept them)"))
 
     def autocast(self):
         return torch.autocast(self.transition_mean.device.type, torch.bfloat16,
@@ -382,6 +398,13 @@ def scale_to_q_loss(values: torch.Tensor) -> torch.Tensor:
     return values[0] / values.clamp(min=1e-8)
 
 
+@torch.no_grad()
+def mdp_embeddings(model: TiMe, sampler: ContextSampler, per_task: int = 512) -> torch.Tensor:
+    """Each of the sampler's MDPs' mean embedding over ``per_task`` contexts from its batch: [K, embedding]."""
+    context = sampler.sample(per_task, model.config.context_size)["context"]
+    return model.embed(context.flatten(0, 1)).view(sampler.k, per_task, -1).mean(1)
+
+
 def train(batches: list[dict[str, np.ndarray]], teachers: Teachers, max_action: float,
           config: TiMeConfig, seed: int = 0, device: str = "cpu", progress: sac.ProgressFn | None = None,
           progress_every: int = 500, checkpoint: sac.CheckpointFn | None = None,
@@ -398,7 +421,7 @@ def train(batches: list[dict[str, np.ndarray]], teachers: Teachers, max_action: 
     latent_dim = teachers.agent.generator.latent_dim if teachers.is_bcq else 0
     if teachers.is_bcq:  # xi_S must be able to reach every correction xi_j makes
         config = replace(config, phi=teachers.agent.config.phi)
-    model = TiMe(obs_dim, act_dim, max_action, config, teachers.is_bcq, latent_dim).to(device)
+    model = TiMe(obs_dim, act_dim, max_action, config, teachers.is_bcq, latent_dim, sampler.k).to(device)
     with torch.no_grad():
         stats = sampler.sample(max(1, 20_000 // sampler.k), 1)
         transitions = torch.cat([stats[key] for key in ("obs", "actions", "rewards", "next_obs")], -1)
@@ -432,6 +455,7 @@ def train(batches: list[dict[str, np.ndarray]], teachers: Teachers, max_action: 
             sums, since = None, 0  # so a checkpoint here needs no running sums
             if checkpoint:
                 checkpoint(update, lambda: sac.training_state(parts, update))  # noqa: B023 (called at once)
+    model.train_embeddings.copy_(mdp_embeddings(model, sampler))
     return model
 
 
@@ -455,6 +479,7 @@ class ZeroShotAgent:
         self.feature_sum = torch.zeros(n_envs, model.config.embedding_dim, device=self.device)
         self.seen = torch.zeros(n_envs, 1, device=self.device)
         self.generator = torch.Generator(device=self.device).manual_seed(seed)  # candidate actions
+        model.require_train_embeddings()
         self.last_embedding: torch.Tensor | None = None
 
     def reset(self) -> None:
@@ -475,12 +500,27 @@ class ZeroShotAgent:
         return self.model.config.act_candidates if self.model.bcq_heads else self.model.config.shooting_candidates
 
     def propose(self, obs: torch.Tensor, embedding: torch.Tensor, n: int) -> torch.Tensor:
-        """[N, obs], [N, embedding] -> [N, n, act]: BCQ's proposals (G_S, then xi_S), or uniform
-        random actions for random shooting."""
+        """[N, obs], [N, embedding] -> [N, n, act]: BCQ's proposals (G_S, then xi_S) at the embedding
+        and, with act_nearest, an equal share at each of the train MDPs' embeddings nearest it; or
+        uniform random actions for random shooting."""
         model = self.model
         if not model.bcq_heads:
             uniform = torch.rand(self.n, n, model.act_dim, generator=self.generator, device=self.device)
             return model.max_action * (2 * uniform - 1)
+        at = [embedding, *self.nearest_train_embeddings(embedding)]
+        return torch.cat([self.proposals_at(obs, e, n // len(at)) for e in at], 1)
+
+    def nearest_train_embeddings(self, embedding: torch.Tensor) -> list[torch.Tensor]:
+        """[N, embedding] -> the act_nearest train MDPs' embeddings nearest each env's, nearest first."""
+        nearest, anchors = self.model.config.act_nearest, self.model.train_embeddings
+        if not nearest:
+            return []
+        closest = torch.cdist(embedding, anchors).topk(nearest, largest=False).indices  # [N, nearest]
+        return [anchors[closest[:, i]] for i in range(nearest)]
+
+    def proposals_at(self, obs: torch.Tensor, embedding: torch.Tensor, n: int) -> torch.Tensor:
+        """[N, obs], [N, embedding] -> n of G_S's proposals perturbed by xi_S, both at the embedding: [N, n, act]."""
+        model = self.model
         obs, embedding = obs[:, None].expand(-1, n, -1), embedding[:, None].expand(-1, n, -1)
         z = bcq.sample_latent((self.n, n, model.latent_dim), self.device, self.generator)
         candidates = model.generate(obs, z, embedding)
@@ -546,7 +586,8 @@ def save_model(model: TiMe, path: str | Path) -> None:
     """Weights as safetensors (atomic); config and shapes in the file's metadata."""
     path = Path(path)
     info = {"obs_dim": model.obs_dim, "act_dim": model.act_dim, "max_action": model.max_action,
-            "bcq_heads": model.bcq_heads, "latent_dim": model.latent_dim, "config": asdict(model.config)}
+            "bcq_heads": model.bcq_heads, "latent_dim": model.latent_dim, "train_mdps": model.train_mdps,
+            "config": asdict(model.config)}
     tensors = {name: t.detach().cpu().contiguous() for name, t in model.state_dict().items()}
     sac.write_atomic(path, safetensors_bytes(tensors, metadata={"time": json.dumps(info)}))
 
@@ -558,7 +599,8 @@ def load_model(path: str | Path, device: str = "cpu") -> TiMe:
             info = json.loads(f.metadata()["time"])
             held = {name: tuple(f.get_slice(name).get_shape()) for name in f.keys()}
         build = lambda: TiMe(info["obs_dim"], info["act_dim"], info["max_action"],  # noqa: E731
-                             TiMeConfig(**info["config"]), info["bcq_heads"], info["latent_dim"])
+                             TiMeConfig(**info["config"]), info["bcq_heads"], info["latent_dim"],
+                             info.get("train_mdps", 0))
         sac.refuse_other_shapes(build, held)
         model = build()
         model.load_state_dict(load_file(str(path)))

@@ -32,8 +32,9 @@ class ContextBCQ(tiMe.TiMe):
     standardisation is left at the identity)."""
 
     def __init__(self, obs_dim: int, act_dim: int, max_action: float, config: tiMe.TiMeConfig,
-                 bcq_config: bcq.BCQConfig):
-        super().__init__(obs_dim, act_dim, max_action, replace(config, phi=bcq_config.phi), True, 2 * act_dim)
+                 bcq_config: bcq.BCQConfig, train_mdps: int = 0):
+        super().__init__(obs_dim, act_dim, max_action, replace(config, phi=bcq_config.phi), True, 2 * act_dim,
+                         train_mdps)
         c, m = self.config, config.embedding_dim
         self.bcq_config = bcq_config
         self.super_q2 = tiMe.mlp(obs_dim + act_dim + m, c.q_width, c.q_layers, 1)
@@ -100,7 +101,7 @@ def train(batches: list[dict[str, np.ndarray]], max_action: float, config: tiMe.
     torch.manual_seed(seed)
     sampler = tiMe.ContextSampler(batches, device)
     obs_dim, act_dim = batches[0]["obs"].shape[1], batches[0]["actions"].shape[1]
-    model = ContextBCQ(obs_dim, act_dim, max_action, config, bcq_config).to(device)
+    model = ContextBCQ(obs_dim, act_dim, max_action, config, bcq_config, sampler.k).to(device)
     with torch.no_grad():
         stats = sampler.sample(max(1, 20_000 // sampler.k), 1)
         model.fit_normalization(torch.cat([stats[key] for key in ("obs", "actions", "rewards", "next_obs")],
@@ -142,13 +143,14 @@ def train(batches: list[dict[str, np.ndarray]], max_action: float, config: tiMe.
             sums, since = None, 0
             if checkpoint:
                 checkpoint(update, lambda: sac.training_state(parts, update))  # noqa: B023 (called at once)
+    model.train_embeddings.copy_(tiMe.mdp_embeddings(model, sampler))
     return model.eval()
 
 
 def save_model(model: ContextBCQ, path: str | Path) -> None:
     """Weights as safetensors (atomic); both configs in the file's metadata."""
     info = {"obs_dim": model.obs_dim, "act_dim": model.act_dim, "max_action": model.max_action,
-            "config": asdict(model.config), "bcq_config": asdict(model.bcq_config)}
+            "train_mdps": model.train_mdps, "config": asdict(model.config), "bcq_config": asdict(model.bcq_config)}
     tensors = {name: t.detach().cpu().contiguous() for name, t in model.state_dict().items()}
     sac.write_atomic(Path(path), safetensors_bytes(tensors, metadata={"context_bcq": json.dumps(info)}))
 
@@ -159,7 +161,7 @@ def load_model(path: str | Path, device: str = "cpu") -> ContextBCQ:
         with safe_open(str(path), framework="pt") as f:
             info = json.loads(f.metadata()["context_bcq"])
         model = ContextBCQ(info["obs_dim"], info["act_dim"], info["max_action"], tiMe.TiMeConfig(**info["config"]),
-                           bcq.BCQConfig(**info["bcq_config"]))
+                           bcq.BCQConfig(**info["bcq_config"]), info.get("train_mdps", 0))
         model.load_state_dict(load_file(str(path)))
     except Exception as e:  # safetensors, json and torch each raise their own kinds
         raise ValueError(f"{path}: not a readable context_bcq weights file ({e})") from e

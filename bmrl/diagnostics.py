@@ -157,9 +157,7 @@ def buffer_embeddings(model: tiMe.TiMe, batches: list[dict[str, np.ndarray]], pe
                       seed: int = 0) -> torch.Tensor:
     """Each MDP's mean embedding over ``per_task`` contexts drawn from its batch: [K, embedding]."""
     torch.manual_seed(seed)
-    sampler = tiMe.ContextSampler(batches, model.transition_mean.device)
-    context = sampler.sample(per_task, model.config.context_size)["context"]
-    return model.embed(context.flatten(0, 1)).view(sampler.k, per_task, -1).mean(1)
+    return tiMe.mdp_embeddings(model, tiMe.ContextSampler(batches, model.transition_mean.device), per_task)
 
 
 class PartSwapAgent(tiMe.ZeroShotAgent):
@@ -222,6 +220,8 @@ def diagnosis(run: Run, model: tiMe.TiMe, teachers: tiMe.Teachers, batches: list
     _, act_dim, max_action = run.spaces()
     rng = np.random.default_rng(seed)
     own = "G_S, xi_S" if model.bcq_heads else "uniform"
+    if model.bcq_heads and model.config.act_nearest:
+        own += f", also at the {model.config.act_nearest} nearest train MDPs"
     policies = {"teacher": ("teacher's policy", "", "", MemorylessPolicy(lambda o: teachers.act(o, rows)))}
     if teachers.is_bcq:
         policies["teacher's candidates, Q_S"] = ("G_j, xi_j", "Q_S", "buffer mean", swap(proposer="teacher"))

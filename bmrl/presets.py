@@ -35,7 +35,8 @@ HALFCHEETAH_DISTILL = dict(
     ranking_loss=True,  # not in the paper; docs/presets.md#ranking-loss
     updates=20_000, batch_per_task=16, lr=1e-3, cosine_decay=True,  # docs/presets.md#distillation-budget
     generator_layers=4, generator_width=768,  # paper: 7x750; docs/presets.md#generator-size
-    act_candidates=100)  # BCQ: 10; docs/presets.md#proposals-when-acting
+    act_candidates=100,  # BCQ: 10; docs/presets.md#proposals-when-acting
+    act_nearest=4)  # not in the paper; docs/presets.md#proposals-at-the-nearest-train-mdps
 HOPPER_DISTILL = dict(
     # halfcheetah's optimisation on hopper; docs/presets.md#hopper-distillation
     ranking_loss=True, updates=20_000, batch_per_task=16, lr=1e-3, cosine_decay=True,
@@ -125,7 +126,7 @@ PRESETS["default"]["halfcheetah-mass"] = dict(
     PRESETS["default"]["halfcheetah"], recent_fraction=1.0,
     teacher=dict(PRESETS["default"]["halfcheetah"]["teacher"], updates=20_000, lr=3e-4),
     distill=dict(PRESETS["default"]["halfcheetah"]["distill"], test_context="recent", generator_layers=3,
-                 generator_width=512))
+                 generator_width=512, act_nearest=0))
 # A family from any gymnasium env takes the thermostat's budgets, measured on no other env; a user
 # tunes them in the run's config.json (docs/presets.md#any-env).
 ANY_ENV = "any gymnasium env"

@@ -98,7 +98,7 @@ def recent(batch: dict[str, np.ndarray], fraction: float) -> dict[str, np.ndarra
 
 
 # What tiMe.TiMeConfig holds for acting, not for training: read from config.json at every evaluation.
-ACTING = ("act_candidates", "shooting_candidates", "test_context", "test_context_size")
+ACTING = ("act_candidates", "act_nearest", "shooting_candidates", "test_context", "test_context_size")
 
 
 def acting(model: tiMe.TiMe) -> dict:
@@ -422,6 +422,11 @@ class Run:
         model = self.weights(name, file, load)
         settings = self.config["phases"]["distill"]  # checked when config.json was read
         model.config = replace(model.config, **{key: settings[key] for key in ACTING if key in settings})
+        try:
+            model.require_train_embeddings()
+        except ValueError as e:
+            raise BadInput(f"{self.path}/{file}: {e}; set act_nearest 0 in config.json or re-run "
+                           "`bmrl distill`") from None
         return model
 
 # --------------------------------------------------------------------------- checkpoints

@@ -56,6 +56,8 @@ def test_a_resumed_training_equals_an_uninterrupted_one(tmp_path):
     resumed = context_bcq.train(batches, 1.0, config, bcq_config, seed=3, resume=kept["state"])
     for name, value in whole.state_dict().items():
         torch.testing.assert_close(resumed.state_dict()[name], value, rtol=0, atol=0, msg=name)
+    # each train MDP's embedding, which acting with act_nearest proposes at, as tiMe's
+    assert whole.train_embeddings.shape == (2, 8) and (whole.train_embeddings[0] != whole.train_embeddings[1]).all()
     path = tmp_path / "context_bcq.safetensors"
     context_bcq.save_model(whole, path)
     loaded = context_bcq.load_model(path)

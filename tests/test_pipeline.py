@@ -263,6 +263,22 @@ def test_acting_settings_are_read_from_the_run_s_config_at_every_evaluation(smok
         Run.open(run_path, "cpu")  # refused as the run is opened, before any rollout
 
 
+def test_act_nearest_from_the_run_s_config_proposes_at_as_many_train_mdps_as_the_model_holds(halfcheetah_smoke,
+                                                                                           tmp_path):
+    run_path = tmp_path / "nearest"
+    shutil.copytree(halfcheetah_smoke[0], run_path)
+    config = json.loads((run_path / "config.json").read_text())
+    for nearest in (3, 5):
+        config["phases"]["distill"]["act_nearest"] = nearest
+        (run_path / "config.json").write_text(json.dumps(config))
+        if nearest == 3:
+            model = Run.open(run_path, "cpu").model()
+            assert model.config.act_nearest == 3 and model.train_embeddings.shape == (4, model.config.embedding_dim)
+        else:  # the smoke run distilled 4 MDPs
+            with pytest.raises(BadInput, match="act_nearest 5, but the model holds the embeddings of 4 train MDPs"):
+                Run.open(run_path, "cpu").model()
+
+
 def test_distill_writes_each_loss_curve_and_what_it_kept_of_the_teachers(smoke_run, halfcheetah_smoke):
     for run, heads in ((smoke_run, []), (halfcheetah_smoke[0], ["generator", "perturbation"])):
         config = json.loads((run / "config.json").read_text())

@@ -113,6 +113,44 @@ def test_super_q_uses_the_context_to_match_each_teacher():
     assert time_error < 0.6 * plain_error, (time_error, plain_error)
 
 
+def test_act_nearest_proposes_an_equal_share_at_the_train_mdps_nearest_the_inferred_embedding():
+    config = replace(SMALL, embedding_dim=2, act_candidates=12, act_nearest=2, phi=0.0)
+    model = tiMe.TiMe(3, 2, 1.0, config, bcq_heads=True, latent_dim=4, train_mdps=5)
+    train = torch.tensor([[0.0, 0.0], [0.5, 0.0], [0.0, 0.9], [-0.5, 0.0], [0.9, 0.9]])
+    model.train_embeddings.copy_(train)
+    # G_S proposes the embedding it is given and xi_S moves nothing (phi 0): a candidate says where it was proposed
+    model.generate = lambda obs, z, embedding: embedding.clone()
+    inferred = torch.tensor([[0.45, 0.05], [-0.1, 0.8]])
+    candidates = tiMe.ZeroShotAgent(model, n_envs=2).propose(torch.zeros(2, 3), inferred, 12)
+    nearest = [[1, 0], [2, 0]]  # by distance: env 0 is 0.07 from MDP 1 and 0.45 from MDP 0; env 1 0.14 from 2
+    for env in range(2):
+        expected = torch.cat([inferred[env].expand(4, 2), train[nearest[env][0]].expand(4, 2),
+                              train[nearest[env][1]].expand(4, 2)])
+        torch.testing.assert_close(candidates[env], expected, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="act_nearest 2, but the model holds the embeddings of 0 train MDPs"):
+        tiMe.ZeroShotAgent(tiMe.TiMe(3, 2, 1.0, config, bcq_heads=True, latent_dim=4), n_envs=1)
+    with pytest.raises(ValueError, match="act_nearest"):
+        replace(config, act_nearest=12)
+
+
+def test_the_distilled_model_keeps_each_train_mdp_s_mean_embedding(tmp_path):
+    batches = random_batches(3, 300, 3, 2)
+    for k, batch in enumerate(batches):
+        batch["rewards"] = batch["rewards"] + 3 * k  # MDPs that f tells apart
+    teacher_agent = bcq.BCQ(3, 3, 2, 1.0, replace(bcq.BCQConfig(), hidden1=16, hidden2=16, vae_hidden=16))
+    teachers = tiMe.Teachers(teacher_agent.requires_grad_(False))
+    model = tiMe.train(batches, teachers, 1.0, replace(SMALL, updates=20, batch_per_task=16), seed=0)
+    with torch.no_grad():  # f of every transition of each MDP, averaged
+        means = torch.stack([model.embed(torch.as_tensor(np.concatenate(
+            [b["obs"], b["actions"], b["rewards"][:, None], b["next_obs"]], 1), dtype=torch.float32)[:, None]).mean(0)
+            for b in batches])
+    apart = torch.cdist(means, means)[~torch.eye(3, dtype=torch.bool)].min()
+    assert model.train_embeddings.shape == (3, 8)
+    assert (model.train_embeddings - means).norm(dim=1).max() < 0.2 * apart  # 512 contexts drawn, not all 300
+    tiMe.save_model(model, tmp_path / "m.safetensors")
+    torch.testing.assert_close(tiMe.load_model(tmp_path / "m.safetensors").train_embeddings, model.train_embeddings)
+
+
 def test_model_file_roundtrip_and_damaged_file(tmp_path):
     model = tiMe.TiMe(3, 2, 1.0, SMALL, bcq_heads=True, latent_dim=4)
     tiMe.save_model(model, tmp_path / "m.safetensors")
