@@ -84,8 +84,8 @@ class TiMeConfig:
     shooting_candidates: int = _doc(100, "random actions per step when acting by random shooting")
     act_candidates: int = _doc(10, "G_S proposals per step when acting BCQ's way")
     act_nearest: int = _doc(0, "when acting BCQ's way, G_S also proposes at the embeddings of this many train MDPs "
-                               "nearest the inferred one, an equal share of act_candidates at each, all ranked "
-                               "at the inferred one (not in the paper; docs/presets.md)")
+                               "nearest the inferred one (all of them, if fewer), an equal share of act_candidates "
+                               "at each, all ranked at the inferred one (not in the paper; docs/presets.md)")
     phi: float = _doc(0.05, "largest perturbation of xi_S, a fraction of max_action (BCQ teachers set theirs)")
     holdout_fraction: float = _doc(0.02, "share of each MDP's transitions the pipeline holds out of training, "
                                          "to measure the fidelity to the teachers on")
@@ -168,7 +168,7 @@ class TiMe(nn.Module):
         super().__init__()
         c = config
         self.obs_dim, self.act_dim, self.max_action, self.config = obs_dim, act_dim, float(max_action), c
-        self.bcq_heads, self.latent_dim, self.train_mdps = bcq_heads, latent_dim, train_mdps
+        self.bcq_heads, self.latent_dim = bcq_heads, latent_dim
         self.layout = transition_layout(obs_dim, act_dim)
         self.transition_dim = 2 * obs_dim + act_dim + 1
         m = c.embedding_dim
@@ -176,8 +176,8 @@ class TiMe(nn.Module):
         self.register_buffer("transition_std", torch.ones(self.transition_dim))
         self.register_buffer("q_mean", torch.zeros(()))
         self.register_buffer("q_std", torch.ones(()))
-        # each train MDP's mean embedding, set when the training ends (act_nearest proposes there);
-        # None (and not saved) where the train MDPs are not known: models saved before it
+        # each train MDP's mean embedding, set when the training ends (act_nearest proposes there): None,
+        # and not saved, before then (so a checkpoint holds none) and in models saved before it existed
         self.register_buffer("train_embeddings", torch.zeros(train_mdps, m) if train_mdps else None)
         self.context_encoder = ContextEncoder(self.transition_dim, c)
         self.state_action_encoder = mlp(obs_dim + act_dim, c.state_action_width, c.state_action_layers,
@@ -229,12 +229,16 @@ class TiMe(nn.Module):
         out = head(self.predictor, torch.cat([features, embedding], -1))
         return out[..., :-1], out[..., -1:]
 
+    @property
+    def train_mdps(self) -> int:
+        """How many train MDPs' embeddings the model holds (0 before its training ends)."""
+        return 0 if self.train_embeddings is None else len(self.train_embeddings)
+
     def require_train_embeddings(self) -> None:
-        """Acting with act_nearest needs at least that many train MDPs' embeddings; else a ValueError."""
-        known = 0 if self.train_embeddings is None else len(self.train_embeddings)
-        if self.bcq_heads and self.config.act_nearest > known:
-            raise ValueError(f"act_nearest {self.config.act_nearest}, but the model holds the embeddings of "
-                             f"{known} train MDPs" + ("" if known else " (it was saved before it kept them)"))
+        """Acting with act_nearest needs the train MDPs' embeddings; a ValueError if the model has none."""
+        if self.bcq_heads and self.config.act_nearest and not self.train_mdps:
+            raise ValueError(f"act_nearest {self.config.act_nearest}, but the model holds no train MDPs' "
+                             "embeddings (it was saved before it kept them)")
 
     def autocast(self):
         return torch.autocast(self.transition_mean.device.type, torch.bfloat16,
@@ -421,7 +425,7 @@ def train(batches: list[dict[str, np.ndarray]], teachers: Teachers, max_action: 
     latent_dim = teachers.agent.generator.latent_dim if teachers.is_bcq else 0
     if teachers.is_bcq:  # xi_S must be able to reach every correction xi_j makes
         config = replace(config, phi=teachers.agent.config.phi)
-    model = TiMe(obs_dim, act_dim, max_action, config, teachers.is_bcq, latent_dim, sampler.k).to(device)
+    model = TiMe(obs_dim, act_dim, max_action, config, teachers.is_bcq, latent_dim).to(device)
     with torch.no_grad():
         stats = sampler.sample(max(1, 20_000 // sampler.k), 1)
         transitions = torch.cat([stats[key] for key in ("obs", "actions", "rewards", "next_obs")], -1)
@@ -455,7 +459,7 @@ def train(batches: list[dict[str, np.ndarray]], teachers: Teachers, max_action: 
             sums, since = None, 0  # so a checkpoint here needs no running sums
             if checkpoint:
                 checkpoint(update, lambda: sac.training_state(parts, update))  # noqa: B023 (called at once)
-    model.train_embeddings.copy_(mdp_embeddings(model, sampler))
+    model.train_embeddings = mdp_embeddings(model, sampler)
     return model
 
 
@@ -470,6 +474,7 @@ class ZeroShotAgent:
     transition's features is f of them all."""
 
     def __init__(self, model: TiMe, n_envs: int, seed: int = 0):
+        model.require_train_embeddings()
         self.model, self.n = model, n_envs
         self.device = next(model.parameters()).device
         c = model.config.recent_context_size
@@ -479,7 +484,6 @@ class ZeroShotAgent:
         self.feature_sum = torch.zeros(n_envs, model.config.embedding_dim, device=self.device)
         self.seen = torch.zeros(n_envs, 1, device=self.device)
         self.generator = torch.Generator(device=self.device).manual_seed(seed)  # candidate actions
-        model.require_train_embeddings()
         self.last_embedding: torch.Tensor | None = None
 
     def reset(self) -> None:
@@ -508,11 +512,14 @@ class ZeroShotAgent:
             uniform = torch.rand(self.n, n, model.act_dim, generator=self.generator, device=self.device)
             return model.max_action * (2 * uniform - 1)
         at = [embedding, *self.nearest_train_embeddings(embedding)]
-        return torch.cat([self.proposals_at(obs, e, n // len(at)) for e in at], 1)
+        shares = [n // len(at)] * len(at)
+        shares[0] += n % len(at)  # the inferred embedding takes what does not divide evenly
+        return torch.cat([self.proposals_at(obs, e, share) for e, share in zip(at, shares)], 1)
 
     def nearest_train_embeddings(self, embedding: torch.Tensor) -> list[torch.Tensor]:
         """[N, embedding] -> the act_nearest train MDPs' embeddings nearest each env's, nearest first."""
-        nearest, anchors = self.model.config.act_nearest, self.model.train_embeddings
+        anchors = self.model.train_embeddings
+        nearest = min(self.model.config.act_nearest, self.model.train_mdps)
         if not nearest:
             return []
         closest = torch.cdist(embedding, anchors).topk(nearest, largest=False).indices  # [N, nearest]

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -43,7 +44,7 @@ def main() -> None:
         teacher = [means["teacher"][t] for t in tasks]
         random = [means["random"][t] for t in tasks]
         for n in args.candidates:
-            model.config.act_candidates = n
+            model.config = replace(model.config, act_candidates=n)
             result = evaluation.run_episodes(tiMe.ZeroShotAgent(model, len(tasks), seed), config["env_id"],
                                              [{config["parameter"]: t} for t in tasks], args.episodes, seed)
             returns = result["returns"].mean(1)

@@ -46,13 +46,14 @@ def main() -> None:
         run = Run.open(args.run, "cpu", lock=False)
         require_validation(run)
         model = run.model()
-        if args.candidates:
-            model.config = replace(model.config, act_candidates=args.candidates)
-        if not all(0 <= n < model.config.act_candidates for n in args.nearest):
-            raise BadInput(f"--nearest takes 0 to {model.config.act_candidates - 1} (the candidates per step)")
+        candidates = args.candidates or model.config.act_candidates
+        most = min(candidates - 1, len(run.distilled_rows))
+        if not all(0 <= n <= most for n in args.nearest):
+            raise BadInput(f"--nearest takes 0 to {most} (below the candidates per step, at most the train MDPs)")
     except BadInput as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
+    model.config = replace(model.config, act_candidates=candidates, act_nearest=0)
     if model.train_embeddings is None:  # saved before tiMe kept them
         every = run.batches_as_distilled()
         model.train_embeddings = buffer_embeddings(model, [every[k] for k in run.distilled_rows],

@@ -19,6 +19,7 @@ import argparse
 import json
 import re
 import sys
+from dataclasses import asdict
 from datetime import date
 from pathlib import Path
 
@@ -29,6 +30,7 @@ sys.path.insert(0, str(ROOT))
 
 import envs  # noqa: E402
 import sac  # noqa: E402
+import tiMe  # noqa: E402
 from bmrl import report  # noqa: E402
 from bmrl.errors import BadInput  # noqa: E402
 from bmrl.presets import at_equal_compute, phase_settings  # noqa: E402
@@ -79,8 +81,9 @@ def not_todays_defaults(run: Run) -> list[str]:
     today = at_equal_compute(phase_settings("default", config["family"], config["precision"]),
                              config["mdps"] - len(config.get("validation_tasks", [])))
     flat = [(f"{phase}.{key}", value) for phase, settings in today.items() for key, value in flatten(settings)]
-    held = dict((f"{phase}.{key}", value) for phase, settings in config["phases"].items()
-                for key, value in flatten(settings))
+    # a distill setting added since the run was made takes its default, as the run's model does
+    phases = {**config["phases"], "distill": asdict(tiMe.TiMeConfig(**config["phases"]["distill"]))}
+    held = dict((f"{phase}.{key}", value) for phase, settings in phases.items() for key, value in flatten(settings))
     return [key for key, value in flat if held.get(key) != value]
 
 

@@ -28,7 +28,6 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import tiMe  # noqa: E402
 from bmrl.diagnostics import PartSwapAgent, buffer_embeddings  # noqa: E402
 from bmrl.errors import BadInput  # noqa: E402
 from bmrl.evaluation import MemorylessPolicy, random_policy, run_episodes  # noqa: E402
@@ -45,7 +44,7 @@ class ProposingElsewhere(PartSwapAgent):
 
     def propose(self, obs, embedding, n):
         shares = self.at.unbind(1)
-        return torch.cat([tiMe.ZeroShotAgent.propose(self, obs, e, n // len(shares)) for e in shares], 1)
+        return torch.cat([self.proposals_at(obs, e, n // len(shares)) for e in shares], 1)
 
 
 def main() -> None:

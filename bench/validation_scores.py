@@ -42,12 +42,11 @@ def require_validation(run: Run) -> None:
         raise BadInput(f"{run.path} has no validation MDPs: make it with --validation-mdps K")
 
 
-def validation_scores(run: Run, model: tiMe.TiMe, episodes: int, agent=tiMe.ZeroShotAgent) -> dict:
-    """``{"validation": ..., "train": ..., "returns": {task: mean return}}`` of ``model`` acting zero-shot
-    as ``agent(model, n_envs, seed)`` acts (tiMe's own zero-shot agent by default)."""
+def validation_scores(run: Run, model: tiMe.TiMe, episodes: int) -> dict:
+    """``{"validation": ..., "train": ..., "returns": {task: mean return}}`` of ``model`` acting zero-shot."""
     config = run.config
     tasks = evaluation_tasks(config)
-    result = run_episodes(agent(model, len(tasks), run.seed("evaluate")), config["env_id"],
+    result = run_episodes(tiMe.ZeroShotAgent(model, len(tasks), run.seed("evaluate")), config["env_id"],
                           [{config["parameter"]: t} for t in tasks], episodes, run.seed("evaluate"))
     records = report.load_results(run.path)
 

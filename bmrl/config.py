@@ -100,6 +100,12 @@ def check_phase_settings(path: Path, phases: dict) -> None:
     for name, value in counts.items():
         if not whole_number(value) or value < 1:
             raise BadInput(f"{path}/config.json: phases.{name} must be a whole number of at least 1, got {value!r}")
+    nearest = phases["distill"].get("act_nearest", 0)  # a run from before it has none
+    if not whole_number(nearest):
+        raise BadInput(f"{path}/config.json: phases.distill.act_nearest must be a whole number, got {nearest!r}")
+    if nearest and teacher["kind"] == "batch_sac":
+        raise BadInput(f"{path}/config.json: phases.distill.act_nearest: with Batch SAC teachers tiMe acts by "
+                       "random shooting and proposes at no embedding; set it to 0")
     for key in ("episodes", "reference_episodes"):
         episodes = evaluate.get(key, 1)  # a run from before reference episodes has none
         if not whole_number(episodes) or not 1 <= episodes <= MAX_EPISODES:

@@ -101,7 +101,7 @@ def train(batches: list[dict[str, np.ndarray]], max_action: float, config: tiMe.
     torch.manual_seed(seed)
     sampler = tiMe.ContextSampler(batches, device)
     obs_dim, act_dim = batches[0]["obs"].shape[1], batches[0]["actions"].shape[1]
-    model = ContextBCQ(obs_dim, act_dim, max_action, config, bcq_config, sampler.k).to(device)
+    model = ContextBCQ(obs_dim, act_dim, max_action, config, bcq_config).to(device)
     with torch.no_grad():
         stats = sampler.sample(max(1, 20_000 // sampler.k), 1)
         model.fit_normalization(torch.cat([stats[key] for key in ("obs", "actions", "rewards", "next_obs")],
@@ -143,7 +143,7 @@ def train(batches: list[dict[str, np.ndarray]], max_action: float, config: tiMe.
             sums, since = None, 0
             if checkpoint:
                 checkpoint(update, lambda: sac.training_state(parts, update))  # noqa: B023 (called at once)
-    model.train_embeddings.copy_(tiMe.mdp_embeddings(model, sampler))
+    model.train_embeddings = tiMe.mdp_embeddings(model, sampler)
     return model.eval()
 
 

@@ -152,7 +152,6 @@ def linear_probe(embeddings: np.ndarray, targets: np.ndarray) -> dict:
     return {"r2_buffer": r_squared(design @ coef, targets), "weights": coef[:-1].tolist(), "bias": float(coef[-1])}
 
 
-@torch.no_grad()
 def buffer_embeddings(model: tiMe.TiMe, batches: list[dict[str, np.ndarray]], per_task: int = 512,
                       seed: int = 0) -> torch.Tensor:
     """Each MDP's mean embedding over ``per_task`` contexts drawn from its batch: [K, embedding]."""

@@ -425,8 +425,8 @@ class Run:
         try:
             model.require_train_embeddings()
         except ValueError as e:
-            raise BadInput(f"{self.path}/{file}: {e}; set act_nearest 0 in config.json or re-run "
-                           "`bmrl distill`") from None
+            raise BadInput(f"{self.path}/{file}: {e}; set phases.distill.act_nearest to 0 in config.json, or "
+                           f"re-run the phase that wrote {file}") from None
         return model
 
 # --------------------------------------------------------------------------- checkpoints

@@ -8,6 +8,7 @@ import pytest
 from helpers import assert_bad_input, invoke
 
 import bcq
+import bmrl
 import envs
 import tiMe
 from bmrl import diagnostics, phases
@@ -263,20 +264,28 @@ def test_acting_settings_are_read_from_the_run_s_config_at_every_evaluation(smok
         Run.open(run_path, "cpu")  # refused as the run is opened, before any rollout
 
 
-def test_act_nearest_from_the_run_s_config_proposes_at_as_many_train_mdps_as_the_model_holds(halfcheetah_smoke,
-                                                                                           tmp_path):
+def test_act_nearest_is_read_from_the_run_s_config_and_the_python_agent_acts_on_it(halfcheetah_smoke, tmp_path):
     run_path = tmp_path / "nearest"
     shutil.copytree(halfcheetah_smoke[0], run_path)
     config = json.loads((run_path / "config.json").read_text())
-    for nearest in (3, 5):
+    actions = {}
+    for nearest in (0, 3):
         config["phases"]["distill"]["act_nearest"] = nearest
         (run_path / "config.json").write_text(json.dumps(config))
-        if nearest == 3:
-            model = Run.open(run_path, "cpu").model()
-            assert model.config.act_nearest == 3 and model.train_embeddings.shape == (4, model.config.embedding_dim)
-        else:  # the smoke run distilled 4 MDPs
-            with pytest.raises(BadInput, match="act_nearest 5, but the model holds the embeddings of 4 train MDPs"):
-                Run.open(run_path, "cpu").model()
+        model = Run.open(run_path, "cpu").model()
+        assert model.config.act_nearest == nearest and model.train_embeddings.shape == (4, model.config.embedding_dim)
+        agent, env = bmrl.load_agent(run_path), bmrl.make_env("halfcheetah", task=0.8)
+        obs, _ = env.reset(seed=0)
+        agent.reset()
+        actions[nearest] = []
+        for _ in range(3):
+            action = agent.act(obs)
+            next_obs, reward, *_ = env.step(action)
+            agent.observe(obs, action, reward, next_obs)
+            actions[nearest].append(action)
+            obs = next_obs
+    # the same model, seed and env: the actions differ only because act_nearest does
+    assert not np.allclose(actions[0], actions[3])
 
 
 def test_distill_writes_each_loss_curve_and_what_it_kept_of_the_teachers(smoke_run, halfcheetah_smoke):

@@ -1,3 +1,4 @@
+import json
 from dataclasses import replace
 
 import numpy as np
@@ -5,6 +6,8 @@ import pytest
 import torch
 import torch.nn as nn
 from helpers import random_batches, random_walks, run_alone
+from safetensors import safe_open
+from safetensors.torch import load_file, save_file
 
 import bcq
 import sac
@@ -121,13 +124,17 @@ def test_act_nearest_proposes_an_equal_share_at_the_train_mdps_nearest_the_infer
     # G_S proposes the embedding it is given and xi_S moves nothing (phi 0): a candidate says where it was proposed
     model.generate = lambda obs, z, embedding: embedding.clone()
     inferred = torch.tensor([[0.45, 0.05], [-0.1, 0.8]])
-    candidates = tiMe.ZeroShotAgent(model, n_envs=2).propose(torch.zeros(2, 3), inferred, 12)
     nearest = [[1, 0], [2, 0]]  # by distance: env 0 is 0.07 from MDP 1 and 0.45 from MDP 0; env 1 0.14 from 2
-    for env in range(2):
-        expected = torch.cat([inferred[env].expand(4, 2), train[nearest[env][0]].expand(4, 2),
-                              train[nearest[env][1]].expand(4, 2)])
-        torch.testing.assert_close(candidates[env], expected, rtol=0, atol=0)
-    with pytest.raises(ValueError, match="act_nearest 2, but the model holds the embeddings of 0 train MDPs"):
+    for n, shares in ((12, (4, 4, 4)), (14, (6, 4, 4))):  # what does not divide evenly goes to the inferred one
+        candidates = tiMe.ZeroShotAgent(model, n_envs=2).propose(torch.zeros(2, 3), inferred, n)
+        for env in range(2):
+            at = [inferred[env], train[nearest[env][0]], train[nearest[env][1]]]
+            expected = torch.cat([e.expand(share, 2) for e, share in zip(at, shares)])
+            torch.testing.assert_close(candidates[env], expected, rtol=0, atol=0)
+    model.config = replace(config, act_nearest=7)  # more than the model holds: all five
+    candidates = tiMe.ZeroShotAgent(model, n_envs=2).propose(torch.zeros(2, 3), inferred, 12)
+    assert {tuple(c) for c in candidates[0, 2:].tolist()} == {tuple(e) for e in train.tolist()}
+    with pytest.raises(ValueError, match="act_nearest 2, but the model holds no train MDPs' embeddings"):
         tiMe.ZeroShotAgent(tiMe.TiMe(3, 2, 1.0, config, bcq_heads=True, latent_dim=4), n_envs=1)
     with pytest.raises(ValueError, match="act_nearest"):
         replace(config, act_nearest=12)
@@ -152,11 +159,22 @@ def test_the_distilled_model_keeps_each_train_mdp_s_mean_embedding(tmp_path):
 
 
 def test_model_file_roundtrip_and_damaged_file(tmp_path):
-    model = tiMe.TiMe(3, 2, 1.0, SMALL, bcq_heads=True, latent_dim=4)
+    model = tiMe.TiMe(3, 2, 1.0, SMALL, bcq_heads=True, latent_dim=4, train_mdps=3)
+    model.train_embeddings.normal_()
     tiMe.save_model(model, tmp_path / "m.safetensors")
     loaded = tiMe.load_model(tmp_path / "m.safetensors")
     obs, actions, embedding = torch.randn(5, 3), torch.rand(5, 2), torch.randn(5, 8)
     torch.testing.assert_close(loaded.q(obs, actions, embedding), model.q(obs, actions, embedding))
+    torch.testing.assert_close(loaded.train_embeddings, model.train_embeddings)
+    # a file from before the model kept its train MDPs' embeddings: none in its tensors or its metadata
+    with safe_open(str(tmp_path / "m.safetensors"), framework="pt") as f:
+        info = json.loads(f.metadata()["time"])
+    del info["train_mdps"]
+    tensors = {name: t for name, t in load_file(str(tmp_path / "m.safetensors")).items() if name != "train_embeddings"}
+    save_file(tensors, str(tmp_path / "old.safetensors"), metadata={"time": json.dumps(info)})
+    old = tiMe.load_model(tmp_path / "old.safetensors")
+    assert old.train_embeddings is None and old.train_mdps == 0
+    torch.testing.assert_close(old.q(obs, actions, embedding), model.q(obs, actions, embedding))
     data = (tmp_path / "m.safetensors").read_bytes()
     (tmp_path / "cut.safetensors").write_bytes(data[:-50])
     try:
