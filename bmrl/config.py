@@ -67,7 +67,7 @@ def whole_number(value) -> bool:
 
 
 COUNTS = ("updates", "batch_size", "batch_per_task", "total_steps", "context_size", "eval_every",
-          "eval_episodes")
+          "eval_episodes", "act_candidates", "shooting_candidates")
 
 
 def check_phase_settings(path: Path, phases: dict) -> None:
