@@ -4,8 +4,11 @@ import helpers  # puts the project on sys.path before any test file imports it
 import pytest
 import torch
 
-# Two threads (this machine's cores) unless OMP_NUM_THREADS says otherwise: a suite run beside a
-# long experiment must not oversubscribe the cores, which slows both 10-80x.
+# The suite runs in 2 pytest-xdist workers (pyproject's addopts), one torch thread each, on 2 cores,
+# and so do the subprocesses a worker starts; without workers (`-n 0`), two threads. OMP_NUM_THREADS
+# overrides both, for a suite run beside a long experiment: oversubscribed cores slow both 10-80x.
+if "PYTEST_XDIST_WORKER" in os.environ:
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
 THREADS = int(os.environ.get("OMP_NUM_THREADS", "2"))
 
 
