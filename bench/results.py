@@ -170,8 +170,7 @@ def family_section(family: str, runs: list[Run]) -> list[str]:
               f"(S = {', '.join(map(str, seeds))})"]
     lines += [f"- seed {run.config['seed']}: {', '.join(run.config['copied_from']['parts'])} copied from "
               f"{run.config['copied_from']['run']} (commit {run.config['copied_from']['commit']}; "
-              f"{run.config['copied_from']['why']}): collect's and the oracle's wall times are that run's, and the "
-              "copied teachers' training is in no total"
+              f"{run.config['copied_from']['why']}): their wall times are that run's"
               for run in runs if "copied_from" in run.config]
     lines += [f"- seed {run.config['seed']}: {', '.join(run.config['untimed']['phases'])} resumed "
               f"({run.config['untimed']['why']}): left out of the wall times"
