@@ -15,7 +15,8 @@ Acting is zero-shot: no parameter update at test time; the embedding is zero at 
 episode and afterwards is f of the episode's latest ``test_context_size`` transitions, or of all
 of them (``test_context``). With BCQ teachers the policy is BCQ's (propose with G_S, perturb with
 xi_S, argmax Q_S), and with ``act_nearest`` G_S also proposes at the train MDPs' embeddings
-nearest M (kept with the model when the training ends; not in the paper); with Batch SAC teachers
+nearest M (kept with the model when the training ends; from the ``act_nearest_after``-th
+transition of an episode on; not in the paper); with Batch SAC teachers
 (the toy) it is random shooting: the argmax of Q_S over uniformly random actions.
 
 Minibatches are stratified, ``batch_per_task`` transitions from every train MDP, so each batched
@@ -86,6 +87,8 @@ class TiMeConfig:
     act_nearest: int = _doc(0, "when acting BCQ's way, G_S also proposes at the embeddings of this many train MDPs "
                                "nearest the inferred one (all of them, if fewer), an equal share of act_candidates "
                                "at each, all ranked at the inferred one (not in the paper; docs/presets.md)")
+    act_nearest_after: int = _doc(1, "act_nearest proposes at the train MDPs only once the episode has this many "
+                                     "transitions: none at the zero embedding (not in the paper; docs/presets.md)")
     phi: float = _doc(0.05, "largest perturbation of xi_S, a fraction of max_action (BCQ teachers set theirs)")
     holdout_fraction: float = _doc(0.02, "share of each MDP's transitions the pipeline holds out of training, "
                                          "to measure the fidelity to the teachers on")
@@ -103,6 +106,8 @@ class TiMeConfig:
             raise ValueError(f"ranking_candidates must be at least 2 (it ranks them), got {self.ranking_candidates}")
         if not 0 <= self.act_nearest < self.act_candidates:
             raise ValueError(f"act_nearest must be in [0, act_candidates), got {self.act_nearest}")
+        if self.act_nearest_after < 0:
+            raise ValueError(f"act_nearest_after must be >= 0, got {self.act_nearest_after}")
         if self.test_context_size < 0:
             raise ValueError(f"test_context_size must be >= 0, got {self.test_context_size}")
         if self.test_context not in TEST_CONTEXTS:
@@ -482,7 +487,7 @@ class ZeroShotAgent:
         self.mask = torch.zeros(n_envs, c, device=self.device)
         self.whole_episode = model.config.test_context == "episode"
         self.feature_sum = torch.zeros(n_envs, model.config.embedding_dim, device=self.device)
-        self.seen = torch.zeros(n_envs, 1, device=self.device)
+        self.seen = torch.zeros(n_envs, 1, device=self.device)  # transitions in each env's episode so far
         self.generator = torch.Generator(device=self.device).manual_seed(seed)  # candidate actions
         self.last_embedding: torch.Tensor | None = None
 
@@ -498,14 +503,15 @@ class ZeroShotAgent:
 
     def informed(self) -> torch.Tensor:
         """[N] bool: which envs' contexts hold a transition yet (the others act on the zero embedding)."""
-        return self.seen[:, 0] > 0 if self.whole_episode else self.mask.sum(1) > 0
+        return self.seen[:, 0] > 0
 
     def candidate_count(self) -> int:
         return self.model.config.act_candidates if self.model.bcq_heads else self.model.config.shooting_candidates
 
     def propose(self, obs: torch.Tensor, embedding: torch.Tensor, n: int) -> torch.Tensor:
         """[N, obs], [N, embedding] -> [N, n, act]: BCQ's proposals (G_S, then xi_S) at the embedding
-        and, with act_nearest, an equal share at each of the train MDPs' embeddings nearest it; or
+        and, with act_nearest, an equal share at each of the train MDPs' embeddings nearest it (at the
+        inferred one again in an env whose episode has fewer than act_nearest_after transitions); or
         uniform random actions for random shooting."""
         model = self.model
         if not model.bcq_heads:
@@ -523,7 +529,10 @@ class ZeroShotAgent:
         if not nearest:
             return []
         closest = torch.cdist(embedding, anchors).topk(nearest, largest=False).indices  # [N, nearest]
-        return [anchors[closest[:, i]] for i in range(nearest)]
+        # the zero embedding that opens an episode lies nearest fast MDPs, whose proposals then set a
+        # still MDP's cheetah running (docs/presets.md#proposals-at-the-nearest-train-mdps)
+        early = (self.seen < self.model.config.act_nearest_after)[:, :, None]  # [N, 1, 1]
+        return list(torch.where(early, embedding[:, None], anchors[closest]).unbind(1))
 
     def proposals_at(self, obs: torch.Tensor, embedding: torch.Tensor, n: int) -> torch.Tensor:
         """[N, obs], [N, embedding] -> n of G_S's proposals perturbed by xi_S, both at the embedding: [N, n, act]."""
@@ -553,11 +562,12 @@ class ZeroShotAgent:
         transition = np.concatenate([obs, actions, np.asarray(rewards)[:, None], next_obs], 1)
         transition = torch.as_tensor(transition, dtype=torch.float32, device=self.device)
         over = torch.as_tensor(np.asarray(episode_over), device=self.device)
+        self.seen += 1
+        self.seen[over] = 0.0
         if self.whole_episode:
             with torch.no_grad():
                 self.feature_sum += self.model.embed(transition[:, None])
-            self.seen += 1
-            self.feature_sum[over], self.seen[over] = 0.0, 0.0
+            self.feature_sum[over] = 0.0
             return
         self.context = torch.roll(self.context, 1, dims=1)
         self.mask = torch.roll(self.mask, 1, dims=1)

@@ -100,9 +100,11 @@ def check_phase_settings(path: Path, phases: dict) -> None:
     for name, value in counts.items():
         if not whole_number(value) or value < 1:
             raise BadInput(f"{path}/config.json: phases.{name} must be a whole number of at least 1, got {value!r}")
-    nearest = phases["distill"].get("act_nearest", 0)  # a run from before it has none
-    if not whole_number(nearest):
-        raise BadInput(f"{path}/config.json: phases.distill.act_nearest must be a whole number, got {nearest!r}")
+    for key in ("act_nearest", "act_nearest_after"):  # a run from before them has neither
+        if not whole_number(phases["distill"].get(key, 0)):
+            raise BadInput(f"{path}/config.json: phases.distill.{key} must be a whole number, "
+                           f"got {phases['distill'][key]!r}")
+    nearest = phases["distill"].get("act_nearest", 0)
     if nearest and teacher["kind"] == "batch_sac":
         raise BadInput(f"{path}/config.json: phases.distill.act_nearest: with Batch SAC teachers tiMe acts by "
                        "random shooting and proposes at no embedding; set it to 0")

@@ -221,6 +221,8 @@ def diagnosis(run: Run, model: tiMe.TiMe, teachers: tiMe.Teachers, batches: list
     own = "G_S, xi_S" if model.bcq_heads else "uniform"
     if model.bcq_heads and model.config.act_nearest:
         own += f", also at the {model.config.act_nearest} nearest train MDPs"
+        if model.config.act_nearest_after:
+            own += f" from step {model.config.act_nearest_after + 1} of an episode on"
     policies = {"teacher": ("teacher's policy", "", "", MemorylessPolicy(lambda o: teachers.act(o, rows)))}
     if teachers.is_bcq:
         policies["teacher's candidates, Q_S"] = ("G_j, xi_j", "Q_S", "buffer mean", swap(proposer="teacher"))

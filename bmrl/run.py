@@ -98,7 +98,8 @@ def recent(batch: dict[str, np.ndarray], fraction: float) -> dict[str, np.ndarra
 
 
 # What tiMe.TiMeConfig holds for acting, not for training: read from config.json at every evaluation.
-ACTING = ("act_candidates", "act_nearest", "shooting_candidates", "test_context", "test_context_size")
+ACTING = ("act_candidates", "act_nearest", "act_nearest_after", "shooting_candidates", "test_context",
+          "test_context_size")
 
 
 def acting(model: tiMe.TiMe) -> dict:

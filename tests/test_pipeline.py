@@ -269,23 +269,25 @@ def test_act_nearest_is_read_from_the_run_s_config_and_the_python_agent_acts_on_
     shutil.copytree(halfcheetah_smoke[0], run_path)
     config = json.loads((run_path / "config.json").read_text())
     actions = {}
-    for nearest in (0, 3):
-        config["phases"]["distill"]["act_nearest"] = nearest
+    for nearest, after in ((0, 0), (3, 0), (3, 2)):
+        config["phases"]["distill"].update(act_nearest=nearest, act_nearest_after=after)
         (run_path / "config.json").write_text(json.dumps(config))
         model = Run.open(run_path, "cpu").model()
-        assert model.config.act_nearest == nearest and model.train_embeddings.shape == (4, model.config.embedding_dim)
+        assert (model.config.act_nearest, model.config.act_nearest_after) == (nearest, after)
+        assert model.train_embeddings.shape == (4, model.config.embedding_dim)
         agent, env = bmrl.load_agent(run_path), bmrl.make_env("halfcheetah", task=0.8)
         obs, _ = env.reset(seed=0)
         agent.reset()
-        actions[nearest] = []
+        actions[nearest, after] = []
         for _ in range(3):
             action = agent.act(obs)
             next_obs, reward, *_ = env.step(action)
             agent.observe(obs, action, reward, next_obs)
-            actions[nearest].append(action)
+            actions[nearest, after].append(action)
             obs = next_obs
-    # the same model, seed and env: the actions differ only because act_nearest does
-    assert not np.allclose(actions[0], actions[3])
+    # the same model, seed and env: the actions differ only because act_nearest and act_nearest_after do
+    assert not np.allclose(actions[0, 0], actions[3, 0])
+    assert not np.allclose(actions[3, 0][:2], actions[3, 2][:2])
 
 
 def test_distill_writes_each_loss_curve_and_what_it_kept_of_the_teachers(smoke_run, halfcheetah_smoke):

@@ -117,7 +117,7 @@ def test_super_q_uses_the_context_to_match_each_teacher():
 
 
 def test_act_nearest_proposes_an_equal_share_at_the_train_mdps_nearest_the_inferred_embedding():
-    config = replace(SMALL, embedding_dim=2, act_candidates=12, act_nearest=2, phi=0.0)
+    config = replace(SMALL, embedding_dim=2, act_candidates=12, act_nearest=2, act_nearest_after=0, phi=0.0)
     model = tiMe.TiMe(3, 2, 1.0, config, bcq_heads=True, latent_dim=4, train_mdps=5)
     train = torch.tensor([[0.0, 0.0], [0.5, 0.0], [0.0, 0.9], [-0.5, 0.0], [0.9, 0.9]])
     model.train_embeddings.copy_(train)
@@ -138,6 +138,25 @@ def test_act_nearest_proposes_an_equal_share_at_the_train_mdps_nearest_the_infer
         tiMe.ZeroShotAgent(tiMe.TiMe(3, 2, 1.0, config, bcq_heads=True, latent_dim=4), n_envs=1)
     with pytest.raises(ValueError, match="act_nearest"):
         replace(config, act_nearest=12)
+
+
+def test_act_nearest_after_proposes_at_the_inferred_embedding_alone_until_the_episode_has_that_many_transitions():
+    config = replace(SMALL, embedding_dim=2, act_candidates=3, act_nearest=2, act_nearest_after=2, phi=0.0)
+    model = tiMe.TiMe(3, 2, 1.0, config, bcq_heads=True, latent_dim=4, train_mdps=3)
+    model.train_embeddings.copy_(torch.tensor([[0.5, 0.0], [0.0, 0.5], [0.9, 0.9]]))
+    model.generate = lambda obs, z, embedding: embedding.clone()  # a candidate says where it was proposed
+    agent = tiMe.ZeroShotAgent(model, n_envs=2)
+    inferred = torch.tensor([[0.4, 0.0], [0.0, 0.4]])
+    own = inferred[:, None].expand(-1, 3, -1)
+    at_nearest = torch.tensor([[[0.4, 0.0], [0.5, 0.0], [0.0, 0.5]], [[0.0, 0.4], [0.0, 0.5], [0.5, 0.0]]])
+    transition = [np.zeros((2, 3)), np.zeros((2, 2)), np.zeros(2), np.zeros((2, 3))]
+    for step, expected in enumerate((own, own, at_nearest)):
+        torch.testing.assert_close(agent.propose(torch.zeros(2, 3), inferred, 3), expected, rtol=0, atol=0)
+        agent.observe(*transition, np.array([False, step == 2]))  # env 1's episode ends after three steps
+    proposed = agent.propose(torch.zeros(2, 3), inferred, 3)
+    torch.testing.assert_close(proposed, torch.stack([at_nearest[0], own[1]]), rtol=0, atol=0)
+    with pytest.raises(ValueError, match="act_nearest_after"):
+        replace(config, act_nearest_after=-1)
 
 
 def test_the_distilled_model_keeps_each_train_mdp_s_mean_embedding(tmp_path):
