@@ -15,8 +15,8 @@ Acting is zero-shot: no parameter update at test time; the embedding is zero at 
 episode and afterwards is f of the episode's latest ``test_context_size`` transitions, or of all
 of them (``test_context``). With BCQ teachers the policy is BCQ's (propose with G_S, perturb with
 xi_S, argmax Q_S), and with ``act_nearest`` G_S also proposes at the train MDPs' embeddings
-nearest M (kept with the model when the training ends; from the ``act_nearest_after``-th
-transition of an episode on; not in the paper); with Batch SAC teachers
+nearest M (kept with the model when the training ends) once the episode has ``act_nearest_after``
+transitions (not in the paper); with Batch SAC teachers
 (the toy) it is random shooting: the argmax of Q_S over uniformly random actions.
 
 Minibatches are stratified, ``batch_per_task`` transitions from every train MDP, so each batched
@@ -529,8 +529,8 @@ class ZeroShotAgent:
         if not nearest:
             return []
         closest = torch.cdist(embedding, anchors).topk(nearest, largest=False).indices  # [N, nearest]
-        # the zero embedding that opens an episode lies nearest fast MDPs, whose proposals then set a
-        # still MDP's cheetah running (docs/presets.md#proposals-at-the-nearest-train-mdps)
+        # the zero embedding that opens an episode names no MDP: proposals at its nearest train MDPs can
+        # start the episode the wrong way (docs/presets.md#proposals-at-the-nearest-train-mdps)
         early = (self.seen < self.model.config.act_nearest_after)[:, :, None]  # [N, 1, 1]
         return list(torch.where(early, embedding[:, None], anchors[closest]).unbind(1))
 

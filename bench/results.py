@@ -34,7 +34,7 @@ import tiMe  # noqa: E402
 from bmrl import report  # noqa: E402
 from bmrl.errors import BadInput  # noqa: E402
 from bmrl.presets import at_equal_compute, phase_settings  # noqa: E402
-from bmrl.run import Run  # noqa: E402
+from bmrl.run import ACTING, Run  # noqa: E402
 
 METHODS = ("tiMe", "context_bcq", "teacher", "batch_sac", "bcq_merged")
 SPLITS = ("train", "validation", "sweep")
@@ -85,6 +85,20 @@ def not_todays_defaults(run: Run) -> list[str]:
     phases = {**config["phases"], "distill": asdict(tiMe.TiMeConfig(**config["phases"]["distill"]))}
     held = dict((f"{phase}.{key}", value) for phase, settings in phases.items() for key, value in flatten(settings))
     return [key for key, value in flat if held.get(key) != value]
+
+
+def stale_acting(run: Run) -> list[str]:
+    """The acting settings in which tiMe's evaluation records differ from how the run's model acts
+    today (config.json's, a setting added since at its default)."""
+    today = asdict(tiMe.TiMeConfig(**run.config["phases"]["distill"]))
+    stale = set()
+    for record in report.load_results(run.path):
+        if record["method"] == "tiMe":
+            acted = {"act_nearest_after": 0, **record["acting"]}  # before it existed: from the first step
+            if not acted["act_nearest"]:
+                acted["act_nearest_after"] = today["act_nearest_after"]  # no proposals to hold back
+            stale |= {key for key in ACTING if acted.get(key) != today[key]}
+    return sorted(stale)
 
 
 def flatten(settings: dict, prefix: str = "") -> list[tuple[str, object]]:
@@ -172,6 +186,9 @@ def family_section(family: str, runs: list[Run]) -> list[str]:
               f"{run.config['copied_from']['run']} (commit {run.config['copied_from']['commit']}; "
               f"{run.config['copied_from']['why']}): their wall times are that run's"
               for run in runs if "copied_from" in run.config]
+    lines += [f"- seed {run.config['seed']}: {', '.join(run.config['reevaluated']['phases'])} re-run on commit "
+              f"{run.config['reevaluated']['commit']} ({run.config['reevaluated']['why']})"
+              for run in runs if "reevaluated" in run.config]
     lines += [f"- seed {run.config['seed']}: {', '.join(run.config['untimed']['phases'])} resumed "
               f"({run.config['untimed']['why']}): left out of the wall times"
               for run in runs if "untimed" in run.config]
@@ -215,6 +232,9 @@ def main(argv: list[str] | None = None) -> None:
             if differ := not_todays_defaults(run):
                 raise BadInput(f"{path}'s settings are not today's defaults ({', '.join(differ[:4])}"
                                f"{', ...' if len(differ) > 4 else ''}); RESULTS.md holds today's defaults only")
+            if stale := stale_acting(run):
+                raise BadInput(f"{path} was evaluated acting otherwise than today ({', '.join(stale)}): "
+                               "evaluate it again (bmrl evaluate RUN)")
             if run.config["family"] in keep:
                 raise BadInput(f"{path} is of {run.config['family']}, whose section --keep keeps")
             others = by_family.setdefault(run.config["family"], [])
