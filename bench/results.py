@@ -75,6 +75,20 @@ def kept_sections(text: str, families: list[str]) -> dict[str, list[str]]:
     return {family: "\n".join(lines).rstrip().splitlines() for family, lines in sections.items()}
 
 
+def kept_dates(old: str, keep: list[str]) -> str:
+    """"A, B are kept from the RESULTS.md it wrote on D": a section kept the time before keeps the
+    date it was written then, and the others take the date the old file was written."""
+    written = re.search(r"on (\d{4}-\d{2}-\d{2})", old)
+    before = re.search(r"the sections of (.*?) are kept from the RESULTS.md it wrote on (\d{4}-\d{2}-\d{2})", old)
+    kept_before = before.group(1).split(", ") if before else []
+    dates: dict[str, list[str]] = {}
+    for family in keep:
+        day = before.group(2) if family in kept_before else written.group(1) if written else "an unrecorded date"
+        dates.setdefault(day, []).append(family)
+    return "; ".join(f"{', '.join(families)} are kept from the RESULTS.md it wrote on {day}"
+                     for day, families in sorted(dates.items()))
+
+
 def not_todays_defaults(run: Run) -> list[str]:
     """The phase settings in which ``run`` differs from today's default preset for its family."""
     config = run.config
@@ -250,9 +264,7 @@ def main(argv: list[str] | None = None) -> None:
         sys.exit(2)
     written = f"on {date.today().isoformat()} from {len(args.runs)} run folder(s) or their records"
     if keep:
-        then = re.search(r"on (\d{4}-\d{2}-\d{2})", old)
-        written += (f"; the sections of {', '.join(keep)} are kept from the RESULTS.md it wrote on "
-                    f"{then.group(1) if then else 'an unrecorded date'}, whose run folders are gone")
+        written += f"; the sections of {kept_dates(old, keep)}, whose run folders are gone"
     lines = ["# Results of the default presets", "",
              f"Written by `python bench/results.py` {written}; nothing here is typed by hand. Each cell is the "
              "mean ± sample std over seeds (n). A split's score is its ratio of sums, Σ(R - R_random) / "
