@@ -76,8 +76,8 @@ def kept_sections(text: str, families: list[str]) -> dict[str, list[str]]:
 
 
 def kept_dates(old: str, keep: list[str]) -> str:
-    """"A, B are kept from the RESULTS.md it wrote on D": a section kept the time before keeps the
-    date it was written then, and the others take the date the old file was written."""
+    """The clause "A, B are kept from the RESULTS.md it wrote on D": a section kept the time before
+    keeps the date it was written then, the others take the date the old file was written."""
     written = re.search(r"on (\d{4}-\d{2}-\d{2})", old)
     before = re.search(r"the sections of (.*?) are kept from the RESULTS.md it wrote on (\d{4}-\d{2}-\d{2})", old)
     kept_before = before.group(1).split(", ") if before else []
@@ -108,8 +108,8 @@ def stale_acting(run: Run) -> list[str]:
     stale = set()
     for record in report.load_results(run.path):
         if record["method"] == "tiMe":
-            acted = {"act_nearest_after": 0, **record["acting"]}  # before it existed: from the first step
-            if not acted["act_nearest"]:
+            acted = {"act_nearest_after": 0, **record.get("acting", {})}  # before it existed: from the first step
+            if not acted.get("act_nearest"):
                 acted["act_nearest_after"] = today["act_nearest_after"]  # no proposals to hold back
             stale |= {key for key in ACTING if acted.get(key) != today[key]}
     return sorted(stale)
