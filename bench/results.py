@@ -76,16 +76,23 @@ def kept_sections(text: str, families: list[str]) -> dict[str, list[str]]:
 
 
 def kept_dates(old: str, keep: list[str]) -> str:
-    """The clause "A, B are kept from the RESULTS.md it wrote on D": a section kept the time before
-    keeps the date it was written then, the others take the date the old file was written."""
+    """The clause "the sections of A, B are kept from the RESULTS.md it wrote on D[; the section of C
+    is kept ...]":
+    a section kept the time before keeps the date it was written then, the others take the date the
+    old file was written."""
     written = re.search(r"on (\d{4}-\d{2}-\d{2})", old)
-    before = re.search(r"the sections of (.*?) are kept from the RESULTS.md it wrote on (\d{4}-\d{2}-\d{2})", old)
-    kept_before = before.group(1).split(", ") if before else []
+    clause = re.search(r"(the sections? of .*?), whose run folders are gone", old)
+    kept_on = {}
+    for part in clause.group(1).split("; ") if clause else []:
+        if kept := re.fullmatch(r"the sections? of (.+) (?:is|are) kept from the RESULTS.md it wrote on "
+                                r"(\d{4}-\d{2}-\d{2})", part):
+            kept_on.update(dict.fromkeys(kept.group(1).split(", "), kept.group(2)))
     dates: dict[str, list[str]] = {}
     for family in keep:
-        day = before.group(2) if family in kept_before else written.group(1) if written else "an unrecorded date"
+        day = kept_on.get(family) or (written.group(1) if written else "an unrecorded date")
         dates.setdefault(day, []).append(family)
-    return "; ".join(f"{', '.join(families)} are kept from the RESULTS.md it wrote on {day}"
+    return "; ".join(f"the section{'s' if len(families) > 1 else ''} of {', '.join(families)} "
+                     f"{'are' if len(families) > 1 else 'is'} kept from the RESULTS.md it wrote on {day}"
                      for day, families in sorted(dates.items()))
 
 
@@ -102,16 +109,19 @@ def not_todays_defaults(run: Run) -> list[str]:
 
 
 def stale_acting(run: Run) -> list[str]:
-    """The acting settings in which tiMe's evaluation records differ from how the run's model acts
-    today (config.json's, a setting added since at its default)."""
+    """The acting settings in which tiMe's evaluation or diagnosis differ from how the run's model
+    acts today (config.json's, a setting added since at its default)."""
     today = asdict(tiMe.TiMeConfig(**run.config["phases"]["distill"]))
+    diagnosis = run.path / "eval" / "diagnosis.json"
+    acted_in = [record.get("acting", {}) for record in report.load_results(run.path) if record["method"] == "tiMe"]
+    if diagnosis.exists():
+        acted_in.append(json.loads(diagnosis.read_text()).get("acting", {}))
     stale = set()
-    for record in report.load_results(run.path):
-        if record["method"] == "tiMe":
-            acted = {"act_nearest_after": 0, **record.get("acting", {})}  # before it existed: from the first step
-            if not acted.get("act_nearest"):
-                acted["act_nearest_after"] = today["act_nearest_after"]  # no proposals to hold back
-            stale |= {key for key in ACTING if acted.get(key) != today[key]}
+    for acting in acted_in:
+        acted = {"act_nearest": 0, "act_nearest_after": 0, **acting}  # before they existed: 0
+        if not acted["act_nearest"]:
+            acted["act_nearest_after"] = today["act_nearest_after"]  # no proposals to hold back
+        stale |= {key for key in ACTING if acted.get(key) != today[key]}
     return sorted(stale)
 
 
@@ -248,7 +258,7 @@ def main(argv: list[str] | None = None) -> None:
                                f"{', ...' if len(differ) > 4 else ''}); RESULTS.md holds today's defaults only")
             if stale := stale_acting(run):
                 raise BadInput(f"{path} was evaluated acting otherwise than today ({', '.join(stale)}): "
-                               "evaluate it again (bmrl evaluate RUN)")
+                               "evaluate and diagnose its run folder again (bmrl evaluate, bmrl diagnose)")
             if run.config["family"] in keep:
                 raise BadInput(f"{path} is of {run.config['family']}, whose section --keep keeps")
             others = by_family.setdefault(run.config["family"], [])
@@ -264,7 +274,7 @@ def main(argv: list[str] | None = None) -> None:
         sys.exit(2)
     written = f"on {date.today().isoformat()} from {len(args.runs)} run folder(s) or their records"
     if keep:
-        written += f"; the sections of {kept_dates(old, keep)}, whose run folders are gone"
+        written += f"; {kept_dates(old, keep)}, whose run folders are gone"
     lines = ["# Results of the default presets", "",
              f"Written by `python bench/results.py` {written}; nothing here is typed by hand. Each cell is the "
              "mean ± sample std over seeds (n). A split's score is its ratio of sums, Σ(R - R_random) / "

@@ -218,6 +218,8 @@ def test_a_mistyped_or_out_of_range_setting_in_config_is_one_line(smoke_run, tmp
              (("extract", "recent_fraction"), 0, "phases.extract.recent_fraction must be in (0, 1], got 0"),
              (("distill", "act_candidates"), 2.5, "phases.distill.act_candidates must be a whole number of at least 1"),
              (("distill", "act_nearest"), 2.0, "phases.distill.act_nearest must be a whole number, got 2.0"),
+             (("distill", "act_nearest_after"), 2.0,
+              "phases.distill.act_nearest_after must be a whole number, got 2.0"),
              (("distill", "act_nearest_after"), -1, "phases.distill: act_nearest_after must be >= 0, got -1"),
              (("distill", "act_nearest"), 1, "act_nearest: with Batch SAC teachers tiMe acts by random shooting")]
     for (phase, key), value, message in edits:

@@ -1,14 +1,18 @@
 """report.py on fabricated run folders: the normalized-score arithmetic and every figure."""
 
+import importlib.util
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 from helpers import invoke
 
+import tiMe
 from bmrl import diagnostics, plots, report
 from bmrl.config import RUN_FORMAT
 from bmrl.presets import phase_settings
+from bmrl.run import ACTING, Run
 
 TRAIN, TEST = [0.0, 1.0, 2.0], [0.5, 1.5]
 
@@ -225,3 +229,51 @@ def test_the_budgets_side_by_side_are_the_presets_updates_times_minibatches():
     assert budget["bcq_merged"][:2] == (20_000, 20_000 * 100) and budget["teacher"][2] == " per MDP"
     assert budget["batch_sac"][:2] == (10_000, 10_000 * 256)
     assert "context_bcq" not in report.budgets({"mdps": 3, "phases": phase_settings("default", "point")})
+
+
+def bench_results():
+    """bench/results.py, the script that writes RESULTS.md, as a module."""
+    path = Path(__file__).resolve().parents[1] / "bench" / "results.py"
+    spec = importlib.util.spec_from_file_location("bench_results", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_results_md_refuses_a_run_evaluated_acting_otherwise_than_its_model_acts_today(tmp_path):
+    results, path = bench_results(), fabricated_run(tmp_path / "run")
+    config = json.loads((path / "config.json").read_text())
+    config["phases"]["distill"]["act_nearest"] = 2
+    (path / "config.json").write_text(json.dumps(config))
+    today = {key: getattr(tiMe.TiMeConfig(**config["phases"]["distill"]), key) for key in ACTING}
+    records = json.loads((path / "eval" / "results.json").read_text())
+
+    def stale_with(acting):
+        for r in records:
+            if r["method"] == "tiMe":
+                r["acting"] = acting
+        (path / "eval" / "results.json").write_text(json.dumps(records))
+        return results.stale_acting(Run.open(path, "cpu", lock=False))
+
+    assert stale_with(today) == []
+    before_it_existed = {key: value for key, value in today.items() if key != "act_nearest_after"}
+    assert stale_with(before_it_existed) == ["act_nearest_after"]  # it acted from the first step
+    assert stale_with({**today, "act_candidates": 7}) == ["act_candidates"]
+    (path / "eval" / "diagnosis.json").write_text(json.dumps({"acting": before_it_existed}))
+    assert stale_with(today) == ["act_nearest_after"]  # the diagnosis acted otherwise
+    (path / "eval" / "diagnosis.json").unlink()
+    config["phases"]["distill"]["act_nearest"] = 0  # no proposals to hold back: any act_nearest_after
+    (path / "config.json").write_text(json.dumps(config))
+    assert stale_with({**before_it_existed, "act_nearest": 0}) == []
+
+
+def test_results_md_keeps_each_kept_section_s_own_date():
+    results = bench_results()
+    old = ("Written by `python bench/results.py` on 2026-12-25 from 1 run folder(s) or their records; the "
+           "sections of point, hopper are kept from the RESULTS.md it wrote on 2026-12-20, whose run folders "
+           "are gone; nothing here is typed by hand.")
+    clause = results.kept_dates(old, ["point", "thermostat"])
+    assert clause == ("the section of point is kept from the RESULTS.md it wrote on 2026-12-20; the section "
+                      "of thermostat is kept from the RESULTS.md it wrote on 2026-12-25")
+    again = f"Written by `python bench/results.py` on 2026-12-26 from 1 run folder(s); {clause}, whose run folders"
+    assert results.kept_dates(again + " are gone", ["point", "thermostat"]) == clause
