@@ -88,7 +88,7 @@ class TiMeConfig:
                                "nearest the inferred one (all of them, if fewer), an equal share of act_candidates "
                                "at each, all ranked at the inferred one (not in the paper; docs/presets.md)")
     act_nearest_after: int = _doc(1, "act_nearest proposes at the train MDPs only once the episode has this many "
-                                     "transitions: none at the zero embedding (not in the paper; docs/presets.md)")
+                                     "transitions (1: not at the zero embedding; not in the paper; docs/presets.md)")
     phi: float = _doc(0.05, "largest perturbation of xi_S, a fraction of max_action (BCQ teachers set theirs)")
     holdout_fraction: float = _doc(0.02, "share of each MDP's transitions the pipeline holds out of training, "
                                          "to measure the fidelity to the teachers on")
