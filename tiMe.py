@@ -522,13 +522,17 @@ class ZeroShotAgent:
         shares[0] += n % len(at)  # the inferred embedding takes what does not divide evenly
         return torch.cat([self.proposals_at(obs, e, share) for e, share in zip(at, shares)], 1)
 
+    def nearest_train_mdps(self, embedding: torch.Tensor) -> torch.Tensor:
+        """[N, embedding] -> [N, nearest]: the rows of the act_nearest train MDPs nearest each env's, nearest first."""
+        nearest = min(self.model.config.act_nearest, self.model.train_mdps)
+        return torch.cdist(embedding, self.model.train_embeddings).topk(nearest, largest=False).indices
+
     def nearest_train_embeddings(self, embedding: torch.Tensor) -> list[torch.Tensor]:
         """[N, embedding] -> the act_nearest train MDPs' embeddings nearest each env's, nearest first."""
-        anchors = self.model.train_embeddings
-        nearest = min(self.model.config.act_nearest, self.model.train_mdps)
-        if not nearest:
+        if not self.model.config.act_nearest:
             return []
-        closest = torch.cdist(embedding, anchors).topk(nearest, largest=False).indices  # [N, nearest]
+        anchors = self.model.train_embeddings
+        closest = self.nearest_train_mdps(embedding)
         # the zero embedding that opens an episode names no MDP: proposals at its nearest train MDPs can
         # start the episode the wrong way (docs/presets.md#proposals-at-the-nearest-train-mdps)
         early = (self.seen < self.model.config.act_nearest_after)[:, :, None]  # [N, 1, 1]

@@ -21,7 +21,6 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import sac  # noqa: E402
@@ -40,8 +39,7 @@ def trace(run: Run, model: tiMe.TiMe, tasks: list[float], steps: list[int]) -> d
     obs, _ = envs.reset(seed=run.seed("evaluate"))
     returns, errors, nearest = np.zeros(len(tasks)), [], []
     while len(errors) <= max(steps):
-        closest = torch.cdist(agent.embedding(), model.train_embeddings).topk(model.config.act_nearest, largest=False)
-        nearest.append(train_tasks[closest.indices.numpy()].mean(1))
+        nearest.append(train_tasks[agent.nearest_train_mdps(agent.embedding()).numpy()].mean(1))
         actions = agent.act(obs)
         next_obs, rewards, terminations, truncations, infos = envs.step(actions)
         over = terminations | truncations
