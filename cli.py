@@ -133,6 +133,7 @@ RAY_ADDRESS = typer.Option(None, "--ray-address", help="a Ray cluster (default: 
 EPISODES = typer.Option(None, help="episodes per task, every method's (default: the preset's)")
 BASELINES = typer.Option("all", "--baselines", help="beside tiMe: all, none, or some of batch_sac,bcq_merged,"
                          "context_bcq")
+MINARI_ROOT = "Minari root (default: MINARI_DATASETS_PATH or ~/.minari/datasets)"
 
 
 def given(ctx: typer.Context, *names: str) -> dict:
@@ -190,7 +191,7 @@ def one_phase(run: Path, phase, wrote: str, device: str, checkpoint_every: float
 def extract_command(run: Path = typer.Argument(..., help="a run folder with buffers"), device: str = DEVICE,
                     checkpoint_every: float = CHECKPOINT_EVERY, engine: str = ENGINE,
                     ray_address: str = RAY_ADDRESS) -> None:
-    """Phase 1: teachers per MDP (BCQ, or Batch SAC for the toy) and the merged baselines."""
+    """Phase 1: teachers per MDP (BCQ, or Batch SAC for the toy), context_bcq and the merged baselines."""
     one_phase(run, extract, "teachers", device, checkpoint_every, engine, ray_address)
 
 
@@ -209,7 +210,7 @@ def evaluate_command(
     with_oracle: bool = typer.Option(False, "--oracle", help="first train the oracle, if the run has none"),
     engine: str = ENGINE, ray_address: str = RAY_ADDRESS,
 ) -> None:
-    """Zero-shot evaluation: tiMe, each MDP's teacher, the oracle, the context-free baselines, random."""
+    """Zero-shot evaluation: tiMe, each MDP's teacher, the oracle, context_bcq, the context-free baselines, random."""
     with one_line_errors():
         folder = how_to_run(checkpoint_every, engine, ray_address)(Run.open(run, device))
         with progress_display() as progress:
@@ -220,7 +221,7 @@ def evaluate_command(
 @app.command("diagnose")
 def diagnose_command(run: Path = typer.Argument(..., help="a run folder with a distilled model"),
                      episodes: int = EPISODES, device: str = DEVICE) -> None:
-    """Which part of tiMe loses the return: its parts swapped for the teachers' on the train tasks."""
+    """Which part of tiMe loses the return: its parts swapped for the teachers' on the train and validation MDPs."""
     with one_line_errors():
         folder = Run.open(run, device)
         with progress_display() as progress:
@@ -291,7 +292,7 @@ def import_command(
                                         "buffer files with a tasks.json"),
     out: Path = typer.Option(..., "--out", help="the new run folder (must not hold files yet)"),
     preset: str = PRESET, seed: int = SEED, device: str = DEVICE, precision: str = PRECISION,
-    root: Path = typer.Option(None, "--root", help="Minari root (default: MINARI_DATASETS_PATH or ~/.minari)"),
+    root: Path = typer.Option(None, "--root", help=MINARI_ROOT),
     env_id: str = typer.Option(None, "--env-id", help="the env to evaluate in, instead of the datasets' own"),
     task_kwarg: str = typer.Option(None, "--task-kwarg", help="the env spec's keyword the MDPs differ in"),
     no_env: bool = typer.Option(False, "--no-env", help="no env to roll out in: train and measure offline"),
@@ -311,7 +312,7 @@ def import_command(
 @app.command()
 def export(run: Path = typer.Argument(..., help="a run folder with buffers"),
            minari: bool = typer.Option(False, "--minari", help="as Minari datasets bmrl/<family>/task_XX-v0"),
-           root: Path = typer.Option(None, "--root", help="Minari root (default: MINARI_DATASETS_PATH or ~/.minari)"),
+           root: Path = typer.Option(None, "--root", help=MINARI_ROOT),
            ) -> None:
     """Write each MDP's batch of a run as a dataset of its episodes."""
     with one_line_errors():

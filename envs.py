@@ -30,13 +30,8 @@ dynamics and keep one reward function, so the MDP must be read from (s, a, s') a
   step, and the energy at 0.05 per kW), the same in every building. The heat that holds the
   setpoint, UA * (20 - T_out), differs fourfold across the interval at the same observation, and a
   memoryless controller cannot correct it by feedback: gains high enough to matter make the lightly
-  damped buildings oscillate. Measured on the 8 train buildings over 32 days, for clipped
-  controllers a = g0 + g1 (20 - T) + g2 (20 - T_out) (a class that holds each building's own
-  deadbeat controller, which lands on 20 °C in one step): the one with the best mean return over
-  all buildings scores (R - R_random) / (R_own - R_random) = 0.63 on average, 0.08 in the leakiest
-  building, with returns -473 against -22 for the buildings' own (random -1900) on a grid search
-  (``tests/test_envs.py``); a Nelder-Mead search over the same class, on 32 days of its own, finds
-  one of mean return -453 (0.75 on average, 0.56 and 0.61 at the interval's ends).
+  damped buildings oscillate: the best context-free linear controller keeps 0.63 of the buildings'
+  own (``tests/test_envs.py``; docs/any-env.md#thermostat).
 - ``bmrl/HalfCheetahMass-v0`` (``mass_scale``): HalfCheetah-v5 with every body's mass multiplied by
   ``mass_scale`` (in the compiled MuJoCo model at construction; gymnasium's XML is not touched, and
   the inertias keep their defaults), its own forward reward x_velocity - 0.1 * ||a||^2, 200 steps.

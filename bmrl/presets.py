@@ -52,7 +52,7 @@ THERMOSTAT_DEFAULT = dict(  # no paper budget; docs/presets.md#thermostat
                  perturbation_width=64, batch_per_task=32, updates=8_000, lr=1e-3, cosine_decay=True),
     episodes=5)
 # Every method 5 episodes per task, the references a score divides by (teacher, oracle, random) 10:
-# single cells moved by up to 0.4 between evaluations at 2 (docs/presets.md#evaluation-episodes).
+# at 2, single cells moved too much between evaluations (docs/presets.md#evaluation-episodes).
 MUJOCO_EPISODES = dict(episodes=5, reference_episodes=10)
 # The oracle always gets the collect phase's budget (docs/presets.md#oracle-budget).
 PRESETS: dict[str, dict[str, dict]] = {

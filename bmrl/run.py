@@ -59,7 +59,7 @@ def refuse_diverged_losses(description: str, step: int, info: dict) -> None:
 
 
 # A file under this bound in absolute value is within any env's sane range; past it, float32 data
-# loses the precision the networks need, and their updates diverge (a probe: 18 of 22 tensors).
+# loses the precision the networks need, and their updates diverge (docs/run-folder.md#what-a-run-folder-survives).
 FAR_OUT_OF_RANGE = 1e6
 
 
@@ -577,8 +577,9 @@ def start(family: str | None, env_id: str | None, task_kwarg: str | None, tasks:
                   if (run.baselines if key == "baselines" else run.config.get(key)) != value}
         if differ:
             held = ", ".join(f"{key}={run.baselines if key == 'baselines' else run.config.get(key)}" for key in differ)
-            raise BadInput(f"--out {out} holds a run with {held}; leave out "
-                           f"{' '.join(f'--{key}' for key in differ)} to resume it, or choose another folder")
+            options = " ".join("--" + key.replace("_", "-") for key in differ)
+            raise BadInput(f"--out {out} holds a run with {held}; leave out {options} to resume it, "
+                           "or choose another folder")
         return run
     if family is not None:
         raise BadInput(f"give a family ({family}) or --env-id, not both")

@@ -93,6 +93,9 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, point_run):
     # a resume goes on with the run's own settings, so one asked for on top of them is refused
     assert_bad_input(invoke("run", "--seed", "0", "--preset", "smoke", "--out", point_run),
                      "holds a run with seed=3; leave out --seed to resume it")
+    # the option named as typed (the config's key has an underscore)
+    assert_bad_input(invoke("run", "--validation-mdps", "1", "--out", point_run),
+                     "holds a run with validation_mdps=0; leave out --validation-mdps to resume it")
     assert (point_run / "config.json").read_text() == before
     # a folder that cannot be created
     assert_bad_input(invoke("collect", "point", "--out", other / "notes.txt" / "run"), "cannot write")
