@@ -31,7 +31,7 @@ dynamics and keep one reward function, so the MDP must be read from (s, a, s') a
   setpoint, UA * (20 - T_out), differs fourfold across the interval at the same observation, and a
   memoryless controller cannot correct it by feedback: gains high enough to matter make the lightly
   damped buildings oscillate: the best context-free linear controller keeps 0.63 of the buildings'
-  own (``tests/test_envs.py``; docs/any-env.md#thermostat).
+  own on average, normalized against random (``tests/test_envs.py``; docs/any-env.md#thermostat).
 - ``bmrl/HalfCheetahMass-v0`` (``mass_scale``): HalfCheetah-v5 with every body's mass multiplied by
   ``mass_scale`` (in the compiled MuJoCo model at construction; gymnasium's XML is not touched, and
   the inertias keep their defaults), its own forward reward x_velocity - 0.1 * ||a||^2, 200 steps.
