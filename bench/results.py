@@ -168,14 +168,16 @@ def wall_line(figures: list[dict]) -> str:
             continue
         extra = [f["baselines_min"][phase] for f in figures if phase in f["baselines_min"]]
         parts.append(f"{phase} {np.mean(minutes):.1f}" + (f" (baselines {np.mean(extra):.1f})" if any(extra) else ""))
+    line = f"- wall time per run, minutes (mean over runs): {', '.join(parts)}"
     whole = [f for f in figures if f["wall_min"] is not None]
+    if not whole:
+        return f"{line}; no run timed whole, so no total"
     total = np.mean([f["wall_min"] for f in whole])
     added = np.mean([sum(f["baselines_min"].values()) for f in whole])
     names = sorted({name for f in figures for name in f["baselines"]})
     over = f" (over the {len(whole)} of {len(figures)} runs timed whole)" if len(whole) < len(figures) else ""
-    return (f"- wall time per run, minutes (mean over runs): {', '.join(parts)}; all phases{over} {total:.1f}, of "
-            f"which the baselines ({', '.join(names) or 'none'}) {added:.1f} (trained in extract, rolled out in "
-            "evaluate)")
+    return (f"{line}; all phases{over} {total:.1f}, of which the baselines ({', '.join(names) or 'none'}) "
+            f"{added:.1f} (trained in extract, rolled out in evaluate)")
 
 
 def family_section(family: str, runs: list[Run]) -> list[str]:

@@ -41,7 +41,8 @@ HOPPER_DISTILL = dict(
     # halfcheetah's optimisation on hopper; docs/presets.md#hopper-distillation
     ranking_loss=True, updates=20_000, batch_per_task=16, lr=1e-3, cosine_decay=True,
     empty_context_fraction=0.1,  # not in the paper; docs/presets.md#empty-contexts
-    test_context="episode")  # paper: the last transition; docs/presets.md#whole-episode-context
+    test_context="episode",  # paper: the last transition; docs/presets.md#whole-episode-context
+    act_nearest=1)  # not in the paper; docs/presets.md#proposals-at-the-nearest-train-mdps
 THERMOSTAT_DEFAULT = dict(  # no paper budget; docs/presets.md#thermostat
     collect=dict(total_steps=8_000, learning_starts=1_000, hidden=64, update_ratio=0.5, batch_size=128,
                  eval_every=1_000),

@@ -277,3 +277,19 @@ def test_results_md_keeps_each_kept_section_s_own_date():
                       "of thermostat is kept from the RESULTS.md it wrote on 2026-12-25")
     again = f"Written by `python bench/results.py` on 2026-12-26 from 1 run folder(s); {clause}, whose run folders"
     assert results.kept_dates(again + " are gone", ["point", "thermostat"]) == clause
+
+
+def test_results_md_gives_a_total_wall_time_only_over_the_runs_timed_whole():
+    results = bench_results()
+
+    def run(wall_min):
+        return {"phase_min": {"collect": 20.0, "extract": 40.0}, "baselines_min": {"collect": 0.0, "extract": 30.0},
+                "wall_min": wall_min, "baselines": ["context_bcq"]}
+
+    assert results.wall_line([run(60.0), run(None)]) == (
+        "- wall time per run, minutes (mean over runs): collect 20.0, extract 40.0 (baselines 30.0); all phases "
+        "(over the 1 of 2 runs timed whole) 60.0, of which the baselines (context_bcq) 30.0 (trained in extract, "
+        "rolled out in evaluate)")
+    assert results.wall_line([run(None), run(None)]) == (
+        "- wall time per run, minutes (mean over runs): collect 20.0, extract 40.0 (baselines 30.0); no run timed "
+        "whole, so no total")
