@@ -155,6 +155,7 @@ def run_figures(run: Run) -> dict:
     figures["missing"] = report.missing_comparisons(rows, run.config)
     figures["baselines"] = run.baselines
     figures["machines"] = sorted({mark.get("machine", "?") for mark in done.values()})
+    figures["seed"] = run.config["seed"]
     figures["finished"] = max(mark.get("finished", "") for mark in done.values())[:10]
     return figures
 
@@ -180,6 +181,18 @@ def wall_line(figures: list[dict]) -> str:
             f"{added:.1f} (trained in extract, rolled out in evaluate)")
 
 
+def wall_lines(figures: list[dict]) -> list[str]:
+    """A wall-time line per CPU the runs' timed phases ran on: times on two CPUs are no mean of one speed."""
+    by_cpu: dict[str, list[dict]] = {}
+    for f in figures:
+        by_cpu.setdefault("; ".join(f["machines"]), []).append(f)
+    lines = []
+    for cpu, group in sorted(by_cpu.items()):
+        seeds = ", ".join(str(f["seed"]) for f in group)
+        lines += [wall_line(group), f"  - CPU: {cpu} (seed{'s' if len(group) > 1 else ''} {seeds})"]
+    return lines
+
+
 def family_section(family: str, runs: list[Run]) -> list[str]:
     config = runs[0].config
     figures = [run_figures(run) for run in runs]
@@ -202,8 +215,7 @@ def family_section(family: str, runs: list[Run]) -> list[str]:
     versions = {run.config["versions"].get("bmrl", "unrecorded") for run in runs}
     validation_option = f" --validation-mdps {len(validation)}" if validation else ""
     lines += ["", f"- seeds {', '.join(map(str, seeds))}; each cell's (n) counts the seeds that have it",
-              wall_line(figures),
-              f"- CPU: {'; '.join(sorted({m for f in figures for m in f['machines']}))}",
+              *wall_lines(figures),
               f"- commit: {', '.join(sorted(versions))}; precision {config['precision']}; "
               f"finished {', '.join(sorted({f['finished'] for f in figures}))}",
               f"- command: `bmrl run {family} --mdps {config['mdps']}{validation_option} --seed S` "

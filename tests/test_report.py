@@ -293,3 +293,18 @@ def test_results_md_gives_a_total_wall_time_only_over_the_runs_timed_whole():
     assert results.wall_line([run(None), run(None)]) == (
         "- wall time per run, minutes (mean over runs): collect 20.0, extract 40.0 (baselines 30.0); no run timed "
         "whole, so no total")
+
+
+def test_results_md_gives_wall_times_per_cpu_without_averaging_two_cpus():
+    results = bench_results()
+
+    def run(seed, cpu, collect_min):
+        return {"phase_min": {"collect": collect_min}, "baselines_min": {"collect": 0.0}, "wall_min": collect_min,
+                "baselines": [], "machines": [cpu], "seed": seed}
+
+    lines = results.wall_lines([run(0, "slow", 40.0), run(1, "fast", 10.0), run(2, "slow", 20.0)])
+    assert lines == [
+        "- wall time per run, minutes (mean over runs): collect 10.0; all phases 10.0, of which the baselines "
+        "(none) 0.0 (trained in extract, rolled out in evaluate)", "  - CPU: fast (seed 1)",
+        "- wall time per run, minutes (mean over runs): collect 30.0; all phases 30.0, of which the baselines "
+        "(none) 0.0 (trained in extract, rolled out in evaluate)", "  - CPU: slow (seeds 0, 2)"]
