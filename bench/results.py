@@ -148,7 +148,8 @@ def run_figures(run: Run) -> dict:
     # a phase resumed by code from before 7f9b221 holds its last attempt's time only: no measure
     untimed = run.config.get("untimed", {}).get("phases", [])
     done = {phase: mark for phase, mark in run.done().items() if phase not in untimed}
-    figures["wall_min"] = None if untimed else sum(mark["wall_s"] for mark in done.values()) / 60
+    whole = not untimed and all(phase in done for phase in PHASE_ORDER)  # every phase done, each timed
+    figures["wall_min"] = sum(mark["wall_s"] for mark in done.values()) / 60 if whole else None
     figures["phase_min"] = {phase: mark["wall_s"] / 60 for phase, mark in done.items()}
     figures["baselines_min"] = {phase: sum(s for part, s in mark.get("parts_s", {}).items()
                                            if part in report.BASELINES) / 60 for phase, mark in done.items()}

@@ -308,3 +308,11 @@ def test_results_md_gives_wall_times_per_cpu_without_averaging_two_cpus():
         "(none) 0.0 (trained in extract, rolled out in evaluate)", "  - CPU: fast (seed 1)",
         "- wall time per run, minutes (mean over runs): collect 30.0; all phases 30.0, of which the baselines "
         "(none) 0.0 (trained in extract, rolled out in evaluate)", "  - CPU: slow (seeds 0, 2)"]
+
+
+def test_results_md_times_a_run_whole_only_once_every_phase_is_done(tmp_path):
+    results, path = bench_results(), fabricated_run(tmp_path / "run")  # done up to evaluate: no diagnosis yet
+    assert results.run_figures(Run.open(path, "cpu", lock=False))["wall_min"] is None
+    marks = json.loads((path / "phases.json").read_text())
+    (path / "phases.json").write_text(json.dumps({**marks, "diagnose": {"wall_s": 1.0}}))
+    assert results.run_figures(Run.open(path, "cpu", lock=False))["wall_min"] == pytest.approx(6 / 60)
